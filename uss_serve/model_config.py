@@ -115,6 +115,7 @@ class USSConfig:
     prompt_dim: int = 256  # prompt embedding width before the prompt MLP
     num_queries: int = 10  # K_q abstraction queries per view
     num_waypoints: int = 10  # M future waypoints
+    waypoint_dt: float = 0.5  # seconds between consecutive waypoints (reading; the paper does not say)
     memory_length: int = 16  # frames per view in the memory bank (0 disables memory)
     memory_layers: int = 2
     memory_heads: int = 8
