@@ -238,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--config", default="tiny", help=f"model config: {', '.join(mc.CONFIGS)} (default tiny)")
     parser.add_argument("--checkpoint", help="training checkpoint written by uss-train (config taken from it)")
-    parser.add_argument("--vision-ckpt", help="PE-Spatial checkpoint (e.g. PE-Spatial-B16-512.pt) for the image encoder")
+    parser.add_argument("--vision-ckpt", help="PE-Spatial checkpoint (PE-Spatial-B16-512.pt) for the image encoder")
     parser.add_argument("--text-ckpt", help="PE-Core checkpoint (e.g. PE-Core-B16-224.pt) for the text tower")
     parser.add_argument("--fp16", action="store_true", help="float16 compute inside the graphs (float32 I/O)")
     parser.add_argument("--seed", type=int, default=0, help="seed for random initialisation (default 0)")
