@@ -32,24 +32,39 @@ def test_wire_layout_is_openpi():
     arr = np.arange(6, dtype=np.float32).reshape(2, 3).T  # non-contiguous on purpose
     # np.float64 subclasses float and packs as a plain float (as with openpi); np.float32 takes the map.
     raw = msgpack.unpackb(codec.packb({"x": arr, "s": np.float32(2.5)}), strict_map_key=False)
-    assert raw["x"] == {b"__ndarray__": True, b"data": np.ascontiguousarray(arr).tobytes(), b"dtype": "<f4",
-                        b"shape": [3, 2]}
+    assert raw["x"] == {
+        b"__ndarray__": True,
+        b"data": np.ascontiguousarray(arr).tobytes(),
+        b"dtype": "<f4",
+        b"shape": [3, 2],
+    }
     assert raw["s"] == {b"__npgeneric__": True, b"data": 2.5, b"dtype": "<f4"}
 
 
 def test_reads_openpi_written_maps():
     """A peer using openpi-client's msgpack_numpy writes these maps (shape as a tuple, packed as an array)."""
     arr = np.arange(12, dtype=np.uint8).reshape(3, 4)
-    peer = msgpack.packb({"frame": {b"__ndarray__": True, b"data": arr.tobytes(), b"dtype": arr.dtype.str,
-                                    b"shape": arr.shape},
-                          "t": {b"__npgeneric__": True, b"data": 7, b"dtype": "<i8"}})
+    peer = msgpack.packb(
+        {
+            "frame": {b"__ndarray__": True, b"data": arr.tobytes(), b"dtype": arr.dtype.str, b"shape": arr.shape},
+            "t": {b"__npgeneric__": True, b"data": 7, b"dtype": "<i8"},
+        }
+    )
     out = codec.unpackb(peer)
     np.testing.assert_array_equal(out["frame"], arr)
     assert out["t"] == np.int64(7) and isinstance(out["t"], np.int64)
 
 
-@pytest.mark.parametrize("arr", [np.array([1 + 2j]), np.array([object()], dtype=object), np.zeros(2, dtype="V4"),
-                                 np.array(["a"]), np.array(["2020-01-01"], dtype="datetime64[D]")])
+@pytest.mark.parametrize(
+    "arr",
+    [
+        np.array([1 + 2j]),
+        np.array([object()], dtype=object),
+        np.zeros(2, dtype="V4"),
+        np.array(["a"]),
+        np.array(["2020-01-01"], dtype="datetime64[D]"),
+    ],
+)
 def test_refuses_to_encode_unsafe_dtypes(arr):
     with pytest.raises(CodecError, match="dtype"):
         codec.packb({"x": arr})
@@ -95,8 +110,13 @@ def test_decoded_arrays_are_read_only_views():
 
 def test_message_builders_round_trip():
     frame = np.zeros((4, 6, 3), np.uint8)
-    msg = protocol.start_message(protocol.box_prompt(1, 2, 3, 4, view=0), [frame, b"\xff\xd8jpeg"], 1.5,
-                                 intrinsics=np.ones((2, 4)), request_id="r1")
+    msg = protocol.start_message(
+        protocol.box_prompt(1, 2, 3, 4, view=0),
+        [frame, b"\xff\xd8jpeg"],
+        1.5,
+        intrinsics=np.ones((2, 4)),
+        request_id="r1",
+    )
     out = codec.unpackb(codec.packb(msg))
     assert out["type"] == protocol.START and out["id"] == "r1" and out["timestamp"] == 1.5
     assert out["prompt"] == {"type": "box", "box": [1.0, 2.0, 3.0, 4.0], "view": 0}

@@ -127,6 +127,8 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "unauthorized": (401, "missing or wrong bearer token"),
     "payload_too_large": (413, "the message is larger than the server's limit"),
     "not_ready": (503, "the model is still loading or warming up"),
+    "not_found": (404, "no such HTTP route"),
+    "method_not_allowed": (405, "the HTTP route exists but not with this method"),
     "internal": (500, "the server failed; details are in its log"),
 }
 # Codes after which the server closes a WebSocket connection (the others leave it open).
@@ -161,8 +163,9 @@ def require(msg: dict[str, Any], name: str, kinds: type | tuple[type, ...], wher
     return check_type(msg[name], name, kinds, where)
 
 
-def optional(msg: dict[str, Any], name: str, kinds: type | tuple[type, ...], default: Any = None,
-             where: str = "message") -> Any:
+def optional(
+    msg: dict[str, Any], name: str, kinds: type | tuple[type, ...], default: Any = None, where: str = "message"
+) -> Any:
     value = msg.get(name)
     return default if value is None else check_type(value, name, kinds, where)
 
@@ -179,8 +182,14 @@ def check_type(value: Any, name: str, kinds: type | tuple[type, ...], where: str
     return value
 
 
-def as_array(value: Any, name: str, dtype: np.dtype | type, shape: Sequence[int | None], where: str = "message",
-             allow_cast: bool = False) -> np.ndarray:
+def as_array(
+    value: Any,
+    name: str,
+    dtype: np.dtype | type,
+    shape: Sequence[int | None],
+    where: str = "message",
+    allow_cast: bool = False,
+) -> np.ndarray:
     """An ndarray field checked for dtype and shape (None = any size on that axis).
 
     Nested lists (JSON bodies) are accepted and converted to `dtype`. A wire ndarray must have `dtype`
@@ -233,9 +242,14 @@ def mask_prompt(mask: np.ndarray | bytes, view: int = 0) -> dict[str, Any]:
     return {F_TYPE: "mask", P_MASK: mask, P_VIEW: int(view)}
 
 
-def start_message(prompt: dict[str, Any], frames: Sequence[np.ndarray | bytes], timestamp: float,
-                  intrinsics: np.ndarray | None = None, poses: np.ndarray | None = None,
-                  request_id: str | int | None = None) -> dict[str, Any]:
+def start_message(
+    prompt: dict[str, Any],
+    frames: Sequence[np.ndarray | bytes],
+    timestamp: float,
+    intrinsics: np.ndarray | None = None,
+    poses: np.ndarray | None = None,
+    request_id: str | int | None = None,
+) -> dict[str, Any]:
     """Open a session. The frames are the ones the prompt was given on, and also the session's first step."""
     msg: dict[str, Any] = {F_TYPE: START, F_PROMPT: prompt, F_FRAMES: list(frames), F_TIMESTAMP: float(timestamp)}
     if intrinsics is not None:
@@ -245,19 +259,22 @@ def start_message(prompt: dict[str, Any], frames: Sequence[np.ndarray | bytes], 
     return _with_id(msg, request_id)
 
 
-def step_message(frames: Sequence[np.ndarray | bytes], timestamp: float, seq: int, epoch: int,
-                 request_id: str | int | None = None) -> dict[str, Any]:
+def step_message(
+    frames: Sequence[np.ndarray | bytes], timestamp: float, seq: int, epoch: int, request_id: str | int | None = None
+) -> dict[str, Any]:
     return _with_id(
         {F_TYPE: STEP, F_FRAMES: list(frames), F_TIMESTAMP: float(timestamp), F_SEQ: int(seq), F_EPOCH: int(epoch)},
         request_id,
     )
 
 
-def prompt_message(prompt: dict[str, Any], frames: Sequence[np.ndarray | bytes], timestamp: float,
-                   request_id: str | int | None = None) -> dict[str, Any]:
+def prompt_message(
+    prompt: dict[str, Any], frames: Sequence[np.ndarray | bytes], timestamp: float, request_id: str | int | None = None
+) -> dict[str, Any]:
     """Re-prompt: replaces the prompt, clears memory and plan, starts a new epoch."""
-    return _with_id({F_TYPE: PROMPT, F_PROMPT: prompt, F_FRAMES: list(frames), F_TIMESTAMP: float(timestamp)},
-                    request_id)
+    return _with_id(
+        {F_TYPE: PROMPT, F_PROMPT: prompt, F_FRAMES: list(frames), F_TIMESTAMP: float(timestamp)}, request_id
+    )
 
 
 def resume_message(session_id: str, secret: str, request_id: str | int | None = None) -> dict[str, Any]:

@@ -1,0 +1,95 @@
+"""Server settings: one frozen dataclass built by the CLI (or by tests) and handed to the app factory."""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+DEFAULT_MODEL = Path(__file__).parent / "models" / "uss-tiny.onnx"
+
+
+@dataclass(frozen=True)
+class VelocityLimits:
+    """Limits of the velocity command, robot frame (+x forward, +y left, +yaw counter-clockwise).
+
+    Defaults suit a Unitree G1 walking indoors. Accelerations are None (off) unless set.
+    """
+
+    max_forward: float = 1.0  # m/s, +x
+    max_backward: float = 0.3  # m/s, magnitude of -x
+    max_lateral: float = 0.5  # m/s, |y|
+    max_yaw_rate: float = 1.0  # rad/s, |yaw rate|
+    max_linear_accel: float | None = None  # m/s^2 on (vx, vy), applied against the previous command
+    max_yaw_accel: float | None = None  # rad/s^2
+
+    def __post_init__(self) -> None:
+        for name in ("max_forward", "max_backward", "max_lateral", "max_yaw_rate"):
+            value = getattr(self, name)
+            if not value >= 0:
+                raise ValueError(f"{name} must be >= 0, got {value!r}")
+        for name in ("max_linear_accel", "max_yaw_accel"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise ValueError(f"{name} must be > 0 or unset, got {value!r}")
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Everything `uss-serve` can be told. Field comments are the CLI's help texts."""
+
+    model: Path = DEFAULT_MODEL  # main ONNX file (step graph); the text and prompt graphs sit beside it
+    host: str = "127.0.0.1"  # address to bind
+    port: int = 8000  # TCP port (0 = any free port)
+    device: str = "cpu"  # cpu or cuda (ONNX Runtime's CUDA provider)
+    threads: int = 0  # ONNX Runtime intra-op threads; 0 = number of CPU cores
+    max_sessions: int = 16  # sessions held at once
+    session_idle_timeout: float = 60.0  # seconds without a message before a session ends
+    token: str | None = None  # bearer token every HTTP and WebSocket request must carry
+    ssl_certfile: Path | None = None
+    ssl_keyfile: Path | None = None
+    max_payload_bytes: int = 32 * 1024 * 1024  # largest accepted message (three raw 1280x720 frames are 8.3 MB)
+    batch_max: int = 1  # >1: step up to this many sessions in one batched graph call (GPU)
+    velocity: VelocityLimits = VelocityLimits()
+
+    def __post_init__(self) -> None:
+        if self.device not in ("cpu", "cuda"):
+            raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
+        checks = {
+            "port": 0 <= self.port <= 65535,
+            "threads": self.threads >= 0,
+            "max_sessions": self.max_sessions >= 1,
+            "session_idle_timeout": self.session_idle_timeout > 0,
+            "max_payload_bytes": self.max_payload_bytes >= 1024,
+            "batch_max": 1 <= self.batch_max <= 64,
+        }
+        expected = {
+            "port": "in 0..65535",
+            "threads": ">= 0",
+            "max_sessions": ">= 1",
+            "session_idle_timeout": "> 0",
+            "max_payload_bytes": ">= 1024",
+            "batch_max": "in 1..64",
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(f"{name} must be {expected[name]}, got {getattr(self, name)!r}")
+        if (self.ssl_certfile is None) != (self.ssl_keyfile is None):
+            raise ValueError("ssl_certfile and ssl_keyfile must be given together")
+        if self.token is not None and not self.token:
+            raise ValueError("token must not be empty")
+
+    @property
+    def intra_op_threads(self) -> int:
+        return self.threads or len(os.sched_getaffinity(0)) or 1
+
+    @property
+    def loopback_only(self) -> bool:
+        """True when the bound address is reachable from this machine only."""
+        if self.host == "localhost":
+            return True
+        try:
+            return ipaddress.ip_address(self.host).is_loopback
+        except ValueError:
+            return False

@@ -1,0 +1,395 @@
+"""One robot session's model state and its step: decode -> preprocess -> inference -> postprocess.
+
+Dims: b batch, v views, s memory slots, p tokens per view, c planner width, l prompt length, m waypoints,
+k waypoints left in a fallback plan, h/w model input pixels, H/W frame pixels.
+
+Everything here runs on the inference worker thread, one session at a time (sessions.py orders the calls);
+nothing here touches the event loop. A step is split into `prepare` (checks, decode, preprocess, feeds) and
+`finish` (memory push, fallback, velocity) so that the worker can run the graph on several sessions'
+feeds at once (batching); the single-session path is `prepare` -> `Engine.step` -> `finish`.
+
+Robot frame: +x forward, +y left, +yaw counter-clockwise; metres, seconds, radians.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from uss_client import protocol as P
+from uss_client.protocol import ProtocolError, as_array, check_type, require
+
+from uss_serve import core
+from uss_serve import model_config as mc
+from uss_serve.engine import Engine
+from uss_serve.prompt_encoding import EncodedPrompt, PromptSpec, encode
+from uss_serve.settings import VelocityLimits
+
+PRESENCE_THRESHOLD = 0.5  # paper: fall back when every view's presence probability is below this
+JPEG_SOI = b"\xff\xd8"  # every JPEG starts with this marker; cheap early refusal of other bytes
+MAX_FRAME_SIDE = 4096  # pixels; bounds decode memory (a small JPEG can claim 32k x 32k) and covers 4K cameras
+_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame markers carry the size
+
+
+def jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(H, W) from a JPEG's start-of-frame header without decoding, or None if no header is found."""
+    i = 2
+    while i + 9 <= len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        length = int.from_bytes(data[i + 2 : i + 4], "big")
+        if marker in _SOF_MARKERS:
+            return int.from_bytes(data[i + 5 : i + 7], "big"), int.from_bytes(data[i + 7 : i + 9], "big")
+        i += 2 + length
+    return None
+
+
+def _ms(seconds: float) -> float:
+    return round(seconds * 1000.0, 3)
+
+
+# --- parsing on the event loop (cheap, before any queueing) ------------------------------------------------
+
+
+@dataclass
+class StepRequest:
+    """A step (or the frames of a start / re-prompt), checked for form."""
+
+    frames: list[np.ndarray | bytes]  # one per view: uint8 [H, W, 3] RGB or JPEG bytes
+    timestamp: float  # seconds, robot clock
+    seq: int
+    epoch: int | None  # None for start / re-prompt (they open the epoch)
+    received: float = field(default_factory=time.perf_counter)  # server clock, for queue_ms / total_ms
+    request_id: Any = None
+
+
+def parse_frames(value: Any, views: int) -> list[np.ndarray | bytes]:
+    check_type(value, P.F_FRAMES, list)
+    if len(value) != views:
+        raise ProtocolError("bad_shape", f"frames must hold one frame per view ({views}), got {len(value)}")
+    frames: list[np.ndarray | bytes] = []
+    for i, frame in enumerate(value):
+        if isinstance(frame, bytes):
+            if not frame.startswith(JPEG_SOI):
+                raise ProtocolError("bad_image", f"frames[{i}] bytes are not JPEG (no FF D8 start marker)")
+            size = jpeg_size(frame)
+            if size is not None and max(size) > MAX_FRAME_SIDE:
+                raise ProtocolError(
+                    "bad_image",
+                    f"frames[{i}] is a {size[1]}x{size[0]} JPEG; the largest side accepted is {MAX_FRAME_SIDE} pixels",
+                )
+            frames.append(frame)
+            continue
+        if isinstance(frame, list):  # JSON body
+            frame = as_array(frame, f"frames[{i}]", np.uint8, (None, None, 3))
+        if not isinstance(frame, np.ndarray):
+            raise ProtocolError(
+                "bad_image",
+                f"frames[{i}] must be a uint8 [H, W, 3] RGB array or JPEG bytes, got {type(frame).__name__}",
+            )
+        if frame.dtype != np.uint8:
+            raise ProtocolError("bad_dtype", f"frames[{i}] must have dtype uint8 (RGB levels), got {frame.dtype}")
+        if (
+            frame.ndim != 3
+            or frame.shape[2] != 3
+            or not 1 <= min(frame.shape[:2]) <= max(frame.shape[:2]) <= MAX_FRAME_SIDE
+        ):
+            raise ProtocolError(
+                "bad_shape",
+                f"frames[{i}] must have shape [H, W, 3] (RGB, sides 1..{MAX_FRAME_SIDE}), got {list(frame.shape)}",
+            )
+        frames.append(frame)
+    return frames
+
+
+def parse_step(msg: dict[str, Any], views: int, received: float, opening: bool = False) -> StepRequest:
+    """A step message's frames, timestamp, seq and epoch; `opening` for start / re-prompt (no epoch)."""
+    where = msg.get(P.F_TYPE, "message")
+    frames = parse_frames(require(msg, P.F_FRAMES, list, where=where), views)
+    timestamp = float(require(msg, P.F_TIMESTAMP, (int, float), where=where))
+    if not math.isfinite(timestamp):
+        raise ProtocolError("bad_field", f"{where} field 'timestamp' must be finite seconds, got {timestamp}")
+    if opening:
+        seq = P.optional(msg, P.F_SEQ, int, default=0, where=where)
+        epoch = None
+    else:
+        seq = require(msg, P.F_SEQ, int, where=where)
+        epoch = require(msg, P.F_EPOCH, int, where=where)
+    return StepRequest(frames, timestamp, seq, epoch, received, msg.get(P.F_ID))
+
+
+def parse_geometry(msg: dict[str, Any], views: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    intr, poses = msg.get(P.F_INTRINSICS), msg.get(P.F_POSES)
+    if (intr is None) != (poses is None):
+        raise ProtocolError("missing_field", "intrinsics and poses must be given together (the 3D code needs both)")
+    if intr is None:
+        return None, None
+    intr = as_array(intr, P.F_INTRINSICS, np.float32, (views, 4), allow_cast=True)
+    poses = as_array(poses, P.F_POSES, np.float32, (views, 7), allow_cast=True)
+    if not np.all(intr[:, :2] > 0):
+        raise ProtocolError("bad_field", "intrinsics fx and fy must be > 0 pixels")
+    norms = np.linalg.norm(poses[:, 3:], axis=1)
+    if not np.all(np.abs(norms - 1) < 1e-3):
+        raise ProtocolError("bad_field", f"poses quaternions (qw, qx, qy, qz) must be unit length, got norms {norms}")
+    return intr, poses
+
+
+# --- the session's model state ---------------------------------------------------------------------------
+
+
+@dataclass
+class Prepared:
+    """A step ready for the graph: its feeds (batch axis of 1) and what `finish` needs."""
+
+    request: StepRequest
+    feeds: dict[str, np.ndarray]
+    timing: dict[str, float]
+    started: float  # server clock when the worker took it
+
+
+class TrackState:
+    """Memory bank, prompt, geometry, previous plan and command of one session."""
+
+    def __init__(self, engine: Engine, limits: VelocityLimits) -> None:
+        cfg = engine.config
+        self.engine = engine
+        self.cfg = cfg
+        self.limits = limits
+        self.bank = core.MemoryBank(cfg.views, cfg.memory_length, cfg.num_tokens, cfg.dim, "float32")
+        self.images = np.empty((1, cfg.views, 3, cfg.image_size, cfg.image_size), np.float32)  # reused buffer
+        self.prompt: EncodedPrompt | None = None
+        self.intrinsics = np.tile(mc.default_intrinsics(cfg), (cfg.views, 1))  # [v, 4] model-input pixels
+        self.poses = mc.default_poses(cfg.views)  # [v, 7]
+        self.geometry_valid = False
+        self.epoch = 0
+        self.seq = -1  # last stepped seq of this epoch
+        self.timestamp: float | None = None  # robot clock of the last stepped frames
+        self.plan: np.ndarray | None = None  # f32 [k, 2], the plan the last command came from
+        self.command: np.ndarray | None = None  # f64 [3], the last command (vx, vy, yaw rate)
+        self.dropped = 0
+        self.steps = 0
+
+    # --- stages ----------------------------------------------------------------------------------------
+    def decode_and_preprocess(
+        self, frames: list[np.ndarray | bytes], timing: dict[str, float]
+    ) -> list[tuple[int, int]]:
+        """Frames -> self.images [1, v, 3, h, w]; returns each view's (H, W)."""
+        t0 = time.perf_counter()
+        decoded = []
+        for i, frame in enumerate(frames):
+            if isinstance(frame, bytes):
+                try:
+                    frame = core.decode_jpeg(frame)
+                except ValueError as exc:
+                    raise ProtocolError("bad_image", f"frames[{i}] is not decodable JPEG: {str(exc)[:200]}") from None
+            decoded.append(frame)
+        t1 = time.perf_counter()
+        pre = self.engine.preprocess
+        try:
+            core.preprocess(decoded, pre.size, pre.mean, pre.std, out=self.images[0], antialias=pre.antialias)
+        except ValueError as exc:  # e.g. a frame side beyond what the resizer takes
+            raise ProtocolError("bad_image", f"frames cannot be preprocessed: {str(exc)[:200]}") from None
+        timing["decode_ms"] = _ms(t1 - t0)
+        timing["preprocess_ms"] = _ms(time.perf_counter() - t1)
+        return [(f.shape[0], f.shape[1]) for f in decoded]
+
+    def _feeds(self, prompt_tokens: np.ndarray, prompt_mask: np.ndarray) -> dict[str, np.ndarray]:
+        return {
+            "images": self.images,
+            "prompt_tokens": prompt_tokens[None],
+            "prompt_mask": prompt_mask[None],
+            "memory": self.bank.storage(batched=True),  # [1, v, s, p, c], zero-copy: the ring as it lies
+            "memory_age": self.bank.ages(batched=True),  # [1, s]
+            "memory_valid": self.bank.valid(batched=True),  # [1, s]
+            "intrinsics": self.intrinsics[None],
+            "poses": self.poses[None],
+            "geometry_valid": np.array([self.geometry_valid]),
+        }
+
+    def prepare(self, request: StepRequest) -> Prepared:
+        """Checks against the session's epoch and order, then decode and preprocess. Raises ProtocolError."""
+        started = time.perf_counter()
+        if self.prompt is None:
+            raise ProtocolError("no_session", "the session has no prompt yet")
+        if request.epoch is not None and request.epoch != self.epoch:
+            if request.epoch < self.epoch:
+                raise ProtocolError(
+                    "stale_epoch",
+                    f"step of epoch {request.epoch}; the session is at epoch {self.epoch} "
+                    "after a reset or re-prompt (use the epoch of the last reply)",
+                )
+            raise ProtocolError("bad_field", f"step epoch {request.epoch} is ahead of the session's {self.epoch}")
+        if request.seq <= self.seq:
+            raise ProtocolError(
+                "out_of_order", f"seq {request.seq} must be greater than the last stepped seq {self.seq}"
+            )
+        if self.timestamp is not None and request.timestamp <= self.timestamp:
+            raise ProtocolError(
+                "out_of_order",
+                f"timestamp {request.timestamp} must be after the last step's {self.timestamp} (seconds, robot clock)",
+            )
+        timing = {"queue_ms": _ms(started - request.received)}
+        self.decode_and_preprocess(request.frames, timing)
+        return Prepared(request, self._feeds(self.prompt.tokens, self.prompt.mask), timing, started)
+
+    def finish(self, prepared: Prepared, outputs: dict[str, np.ndarray], inference_s: float) -> dict[str, Any]:
+        """Postprocess one session's slice of the step outputs (batch axis of 1) into a result message."""
+        t0 = time.perf_counter()
+        request = prepared.request
+        waypoints = np.asarray(outputs["waypoints"][0], np.float32)  # [m, 2]
+        logits = np.asarray(outputs["presence_logits"][0], np.float64)  # [v]
+        presence = (1.0 / (1.0 + np.exp(-logits))).astype(np.float32)
+        self.bank.push(np.ascontiguousarray(outputs["frame_tokens"][0], dtype=np.float32))  # [v, p, c]
+        if self.steps == 0 and self.prompt.anchor is not None:
+            # Date the anchor to the prompted frame: from the next step on both carry the same age.
+            self.bank.set_anchor(self.prompt.anchor)
+
+        dt = None if self.timestamp is None else request.timestamp - self.timestamp
+        fallback = bool(np.all(presence < PRESENCE_THRESHOLD))
+        if fallback:
+            plan = self._fallback_plan(dt)
+        else:
+            plan = waypoints
+        command = self._velocity(plan, dt)
+
+        self.plan, self.command = plan, command
+        self.seq, self.timestamp = request.seq, request.timestamp
+        self.steps += 1
+        timing = prepared.timing
+        timing["inference_ms"] = _ms(inference_s)
+        timing["postprocess_ms"] = _ms(time.perf_counter() - t0)
+        timing["total_ms"] = _ms(time.perf_counter() - request.received)
+        reply = {
+            P.F_TYPE: P.RESULT,
+            P.F_EPOCH: self.epoch,
+            P.F_SEQ: request.seq,
+            P.F_TIMESTAMP: request.timestamp,
+            P.R_WAYPOINTS: waypoints,
+            P.R_PRESENCE: presence,
+            P.R_VELOCITY: command.astype(np.float32),
+            P.R_PLAN: plan.astype(np.float32),
+            P.R_FALLBACK: fallback,
+            P.R_DROPPED: self.dropped,
+            P.R_TIMING: {name: timing.get(name, 0.0) for name in P.TIMING_FIELDS},
+        }
+        if request.request_id is not None:
+            reply[P.F_ID] = request.request_id
+        return reply
+
+    def step(self, request: StepRequest) -> dict[str, Any]:
+        prepared = self.prepare(request)
+        t0 = time.perf_counter()
+        outputs = self.engine.step(prepared.feeds)
+        return self.finish(prepared, outputs, time.perf_counter() - t0)
+
+    # --- fallback and velocity -------------------------------------------------------------------------
+    def _fallback_plan(self, dt: float | None) -> np.ndarray:
+        """The previous plan, dead-reckoned into the current robot frame and shifted by one waypoint.
+
+        The robot is taken to have driven the last command (vx, vy, yaw rate), constant, for dt seconds
+        (exact SE(2) integration); each waypoint p of the old frame is R(-dtheta) (p - d) in the new one.
+        """
+        if self.plan is None or len(self.plan) == 0:
+            return np.zeros((0, 2), np.float32)
+        plan = self.plan.astype(np.float64)
+        if self.command is not None and dt is not None:
+            vx, vy, wz = self.command
+            theta = wz * dt
+            if abs(wz) < 1e-9:
+                dx, dy = vx * dt, vy * dt
+            else:
+                dx = (vx * math.sin(theta) - vy * (1 - math.cos(theta))) / wz
+                dy = (vx * (1 - math.cos(theta)) + vy * math.sin(theta)) / wz
+            c, s = math.cos(theta), math.sin(theta)
+            shifted = plan - np.array([dx, dy])
+            plan = np.stack([c * shifted[:, 0] + s * shifted[:, 1], -s * shifted[:, 0] + c * shifted[:, 1]], axis=1)
+        return plan[1:].astype(np.float32)
+
+    def _velocity(self, plan: np.ndarray, dt: float | None) -> np.ndarray:
+        if len(plan) == 0:
+            return np.zeros(3)  # nothing left to follow: stand still
+        lim = self.limits
+        return np.asarray(
+            core.waypoints_to_velocity(
+                plan.astype(np.float64),
+                self.cfg.waypoint_dt,
+                max_forward=lim.max_forward,
+                max_backward=lim.max_backward,
+                max_lateral=lim.max_lateral,
+                max_yaw_rate=lim.max_yaw_rate,
+                previous=None if self.command is None else tuple(self.command),
+                dt=dt,
+                max_linear_accel=lim.max_linear_accel,
+                max_yaw_accel=lim.max_yaw_accel,
+            ),
+            np.float64,
+        )
+
+    # --- opening an epoch: start and re-prompt -----------------------------------------------------------
+    def open(
+        self,
+        spec: PromptSpec,
+        request: StepRequest,
+        intrinsics: np.ndarray | None = None,
+        poses: np.ndarray | None = None,
+        new_epoch: bool = False,
+    ) -> dict[str, Any]:
+        """Encode the prompt on the request's frames, clear the memory, and step those frames as the first step.
+
+        Nothing of the session changes until the prompt is encoded, so a refused re-prompt (a box off the
+        frame, an empty mask) leaves the session as it was.
+        """
+        started = time.perf_counter()
+        timing = {"queue_ms": _ms(started - request.received)}
+        sizes = self.decode_and_preprocess(request.frames, timing)
+        t0 = time.perf_counter()
+        frame_tokens = None
+        if spec.kind != "text":
+            # Spatial prompts read this frame's projected tokens, which depend on neither the prompt nor the
+            # memory: one run with no prompt and every memory slot masked gives them.
+            l = self.cfg.prompt_length
+            feeds = self._feeds(np.zeros((l, self.cfg.dim), np.float32), np.zeros(l, bool))
+            feeds["memory_valid"] = np.zeros_like(feeds["memory_valid"])
+            frame_tokens = self.engine.step(feeds)["frame_tokens"][0]  # [v, p, c]
+        prompt = encode(self.engine, spec, sizes[spec.view], frame_tokens)
+        prompt_s = time.perf_counter() - t0
+
+        self.prompt = prompt
+        if intrinsics is not None:
+            self._set_geometry(intrinsics, poses, sizes)
+        self._clear(new_epoch)
+        prepared = Prepared(request, self._feeds(prompt.tokens, prompt.mask), timing, started)
+        t1 = time.perf_counter()
+        outputs = self.engine.step(prepared.feeds)
+        reply = self.finish(prepared, outputs, time.perf_counter() - t1)
+        reply[P.R_TIMING]["prompt_ms"] = _ms(prompt_s)
+        return reply
+
+    def _clear(self, new_epoch: bool) -> None:
+        """Empty the memory (re-setting a mask prompt's anchor) and forget plan and command."""
+        self.bank.reset()
+        if self.prompt is not None and self.prompt.anchor is not None:
+            self.bank.set_anchor(self.prompt.anchor)  # [p, c] into every view's anchor slot
+        if new_epoch:
+            self.epoch += 1
+        self.seq, self.timestamp, self.plan, self.command, self.steps = -1, None, None, None, 0
+
+    def reset(self) -> int:
+        """Forget memory, plan and command; keep the prompt (a mask prompt's anchor stays). New epoch."""
+        self._clear(new_epoch=True)
+        return self.epoch
+
+    def _set_geometry(self, intrinsics: np.ndarray, poses: np.ndarray, sizes: list[tuple[int, int]]) -> None:
+        """Intrinsics from the start frames' pixels to model-input pixels (the squash resize scales each axis)."""
+        s = self.cfg.image_size
+        scale = np.array([[s / w, s / h, s / w, s / h] for h, w in sizes], np.float32)  # (fx, fy, cx, cy)
+        self.intrinsics = (intrinsics * scale).astype(np.float32)
+        self.poses = poses.astype(np.float32)
+        self.geometry_valid = True
