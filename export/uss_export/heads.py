@@ -1,0 +1,74 @@
+"""The shared view decoder (with the presence query) and the waypoint decoder (paper section 3.3).
+
+Dims legend: n batch of views (b * v), b batch, v views, q abstraction queries (K_q), p tokens per view,
+m waypoints, c width.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from uss_serve.model_config import USSConfig
+
+from .layers import FFN_RATIO, DecoderLayer
+
+
+class ViewDecoder(nn.Module):
+    """[S^; v^] = Dec([Q; q_pres], Z~): keys Z_f + PETR code, values Z_f; shared by all views.
+
+    Returns the view state S^ [n, q, c] and one presence logit per view [n].
+    Reading: q_pres is learned per view index (the paper writes q_pres^(n)).
+    """
+
+    def __init__(self, cfg: USSConfig):
+        super().__init__()
+        self.views = cfg.views
+        self.num_queries = cfg.num_queries
+        self.presence_query = nn.Parameter(torch.zeros(cfg.views, 1, cfg.dim))
+        self.layers = nn.ModuleList(
+            DecoderLayer(cfg.dim, cfg.decoder_heads, FFN_RATIO * cfg.dim) for _ in range(cfg.decoder_layers)
+        )
+        self.norm = nn.LayerNorm(cfg.dim)
+        self.presence = nn.Linear(cfg.dim, 1)
+
+    def forward(
+        self, queries: torch.Tensor, z_fused: torch.Tensor, key_pos: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """queries [n, q, c], z_fused [n, p, c], key_pos [n, p, c] -> (S^ [n, q, c], logits [n])."""
+        n = queries.shape[0]
+        presence = self.presence_query.repeat(n // self.views, 1, 1)  # [n, 1, c], view index fastest
+        x = torch.cat([queries, presence], dim=1)  # [n, q + 1, c]
+        for layer in self.layers:
+            x = layer(x, z_fused, key_pos=key_pos)
+        x = self.norm(x)
+        return x[:, : self.num_queries], self.presence(x[:, self.num_queries]).squeeze(-1)
+
+
+class WaypointDecoder(nn.Module):
+    """S_t [b, v * q, c] -> waypoints [b, m, 2]: M learned queries cross-attend every view's state.
+
+    Outputs are (x, y) in the robot frame at the time of the frame (+x forward, +y left), metres.
+    Reading: the learned view embedding of S_t is added here, so that the waypoint queries can tell the
+    cameras apart (the world model sees S_t without it and has its own token embedding).
+    """
+
+    def __init__(self, cfg: USSConfig):
+        super().__init__()
+        self.num_queries = cfg.num_queries
+        self.queries = nn.Parameter(torch.zeros(cfg.num_waypoints, cfg.dim))
+        self.view_embed = nn.Parameter(torch.zeros(cfg.views, 1, cfg.dim))
+        self.layers = nn.ModuleList(
+            DecoderLayer(cfg.dim, cfg.decoder_heads, FFN_RATIO * cfg.dim) for _ in range(cfg.waypoint_layers)
+        )
+        self.norm = nn.LayerNorm(cfg.dim)
+        self.out = nn.Linear(cfg.dim, 2)
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        b, vq, c = state.shape
+        view_embed = self.view_embed.expand(-1, self.num_queries, -1).reshape(1, vq, c)  # [1, v * q, c]
+        context = state + view_embed  # [b, v * q, c]
+        x = self.queries.expand(b, -1, -1)  # [b, m, c]
+        for layer in self.layers:
+            x = layer(x, context)
+        return self.out(self.norm(x))  # [b, m, 2] metres

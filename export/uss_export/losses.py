@@ -1,0 +1,77 @@
+"""The USS training objective, exactly as the paper writes it (sections 3.3-3.5).
+
+Dims legend: b batch (samples, or samples x time steps flattened), m waypoints, v views,
+n sparse state tokens (v * K_q), c width.
+
+    L_wp   = 1/(2M) sum_i ||w^_i - w*_i||_1                       mean over the batch
+    L_pres = BCE-with-logits(v^, v*)                               mean over views and batch
+    L_wm   = 1/(n c) sum_{i,c} SmoothL1_beta(LN(S~) - sg(LN(S_ema)))  mean over the batch
+    L      = L_wp + lambda_pres L_pres + lambda_wm L_wm
+LN is a per-token LayerNorm without affine parameters; sg is stop-gradient.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+
+
+class LossTerms(NamedTuple):
+    total: torch.Tensor
+    waypoint: torch.Tensor
+    presence: torch.Tensor
+    world_model: torch.Tensor  # zero when the world model is off or the window has no next frame
+
+    def as_floats(self) -> dict[str, float]:
+        return {name: float(value.detach()) for name, value in self._asdict().items()}
+
+
+def _same_shape(name: str, pred: torch.Tensor, target: torch.Tensor) -> None:
+    if pred.shape != target.shape:
+        raise ValueError(f"{name}: prediction shape {list(pred.shape)} differs from target {list(target.shape)}")
+
+
+def waypoint_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """pred, target [b, m, 2] metres -> scalar: per-sample L1 summed over waypoints and axes / (2M), batch mean."""
+    _same_shape("waypoints", pred, target)
+    if pred.dim() != 3 or pred.shape[-1] != 2:
+        raise ValueError(f"waypoints: expected [b, m, 2], got {list(pred.shape)}")
+    per_sample = (pred - target).abs().sum(dim=(1, 2)) / (2 * pred.shape[1])  # [b]
+    return per_sample.mean()
+
+
+def presence_loss(logits: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+    """logits [b, v], visible [b, v] (bool or {0, 1}) -> scalar BCE-with-logits, mean over views and batch."""
+    _same_shape("presence", logits, visible)
+    return F.binary_cross_entropy_with_logits(logits, visible.to(logits.dtype))
+
+
+def world_model_loss(pred: torch.Tensor, target: torch.Tensor, beta: float) -> torch.Tensor:
+    """pred S~_{t+1}, target S^ema_{t+1} [b, n, c] -> scalar normalised SmoothL1 (target never gets gradients)."""
+    _same_shape("world model state", pred, target)
+    c = pred.shape[-1]
+    pred_n = F.layer_norm(pred, (c,))
+    target_n = F.layer_norm(target.detach(), (c,))
+    return F.smooth_l1_loss(pred_n, target_n, beta=beta)  # mean over b, n and c
+
+
+def uss_loss(
+    waypoints: torch.Tensor,
+    waypoints_target: torch.Tensor,
+    presence_logits: torch.Tensor,
+    visible: torch.Tensor,
+    wm_pred: torch.Tensor | None,
+    wm_target: torch.Tensor | None,
+    lambda_pres: float,
+    lambda_wm: float,
+    beta: float,
+) -> LossTerms:
+    """The total objective and its terms; pass wm_pred = wm_target = None when there is no world-model term."""
+    wp = waypoint_loss(waypoints, waypoints_target)
+    pres = presence_loss(presence_logits, visible)
+    if (wm_pred is None) != (wm_target is None):
+        raise ValueError("wm_pred, wm_target: give both or neither")
+    wm = world_model_loss(wm_pred, wm_target, beta) if wm_pred is not None else wp.new_zeros(())
+    return LossTerms(wp + lambda_pres * pres + lambda_wm * wm, wp, pres, wm)

@@ -1,0 +1,313 @@
+"""USS: the unified spatial-semantic tracker, composed from its parts, and its three ONNX export wrappers.
+
+Dims legend (as uss_serve/model_config.py): b batch, v views, n = b * v views stepped together, s memory
+slots (anchor last), p tokens per view, W vision tower width, c planner width, l prompt tokens,
+q abstraction queries per view (K_q), m waypoints, h/w model input pixels.
+
+One control step (paper section 3):
+    V_t   = Linear(E_vis(I_t)[:, 1:])                      frame tokens [n, p, c] (what the memory stores)
+    Z_t   = MemoryEncoder(V_t, memory)                      [n, p, c]
+    Q, Z_f = PromptFusion(Z_t, Y)                           [n, q, c], [n, p, c]
+    S^, v^ = ViewDecoder([Q; q_pres], Z_f + PETR on keys)   [n, q, c], [n]
+    W^_t  = WaypointDecoder(concat_views S^)                [b, m, 2] metres, robot frame (+x fwd, +y left)
+`Representation` is everything from the projection to S^: the pathway the world model's EMA target copies.
+Reading: the EMA pathway starts at the projection and reads the online image encoder's features of frame
+t+1, detached. The encoder is frozen but for its last block(s), so a second encoder copy would cost a ViT
+pass per frame for almost no change in the target.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from uss_serve.model_config import USSConfig
+
+from .fusion import PromptFusion
+from .heads import ViewDecoder, WaypointDecoder
+from .memory import MemoryEncoder
+from .pe import LoadReport, TextTransformer, VisionTransformer, load_text_checkpoint, load_vision_checkpoint
+from .petr import PETRCode
+from .prompts import PromptEncoder
+from .world_model import WorldModel, make_ema_copy
+
+_INIT_STD = 0.02  # planner Linears and learned embeddings (ViT/BERT convention)
+
+
+def check_input(name: str, x: torch.Tensor, shape: tuple[int | None, ...], dtype: torch.dtype | None = None) -> None:
+    """Raise a ValueError naming `name` when x's shape (None = any size) or dtype is not the expected one."""
+    if torch.jit.is_tracing():  # the exporter traces the contract's example inputs; traced sizes only warn here
+        return
+    want = "[" + ", ".join("b" if d is None else str(d) for d in shape) + "]"
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name}: expected a tensor {want}, got {type(x).__name__}")
+    if x.dim() != len(shape) or any(d is not None and d != g for d, g in zip(shape, x.shape, strict=True)):
+        raise ValueError(f"{name}: expected shape {want}, got {list(x.shape)}")
+    if dtype is not None and x.dtype != dtype:
+        raise ValueError(f"{name}: expected dtype {dtype}, got {x.dtype}")
+    if dtype is None and not x.is_floating_point():
+        raise ValueError(f"{name}: expected a floating-point tensor, got {x.dtype}")
+
+
+class StepOutput(NamedTuple):
+    waypoints: torch.Tensor  # [b, m, 2] metres, robot frame
+    presence_logits: torch.Tensor  # [b, v]
+    frame_tokens: torch.Tensor  # [b, v, p, c]
+    state: torch.Tensor  # [b, v * q, c], S_t (the world model's input)
+
+
+class Representation(nn.Module):
+    """Projection, memory, fusion, PETR code and view decoder, on views stacked into the batch (n = b * v)."""
+
+    def __init__(self, cfg: USSConfig):
+        super().__init__()
+        self.proj = nn.Linear(cfg.vision.width, cfg.dim)
+        self.memory = MemoryEncoder(cfg)
+        self.fusion = PromptFusion(cfg)
+        self.petr = PETRCode(cfg)
+        self.decoder = ViewDecoder(cfg)
+
+    def project(self, features: torch.Tensor) -> torch.Tensor:
+        """Vision tower output [n, 1 + p, W] -> frame tokens V [n, p, c] (CLS dropped)."""
+        return self.proj(features[:, 1:])
+
+    def forward(
+        self,
+        frame_tokens: torch.Tensor,
+        prompt_tokens: torch.Tensor,
+        prompt_mask: torch.Tensor,
+        memory: torch.Tensor,
+        memory_age: torch.Tensor,
+        memory_valid: torch.Tensor,
+        intrinsics: torch.Tensor,
+        poses: torch.Tensor,
+        geometry_valid: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """All inputs per view ([n, ...]) -> (S^ [n, q, c], presence logits [n])."""
+        z = self.memory(frame_tokens, memory, memory_age, memory_valid)  # [n, p, c]
+        queries, z_fused = self.fusion(z, prompt_tokens, prompt_mask)  # [n, q, c], [n, p, c]
+        key_pos = self.petr(intrinsics, poses, geometry_valid).to(z_fused.dtype)  # [n, p, c]
+        return self.decoder(queries, z_fused, key_pos)
+
+
+class USS(nn.Module):
+    """The whole model. `inference_modules()` is what the exported graphs contain; the world model and the
+    EMA pathway (`world_model`, `ema_pathway`, present when cfg.use_world_model) are training-only."""
+
+    def __init__(self, cfg: USSConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.vision = VisionTransformer(cfg.vision)  # initialises itself (pe.py) or loads PE-Spatial
+        self.text = TextTransformer(cfg.text)  # likewise, PE-Core; frozen in training
+        self.representation = Representation(cfg)
+        self.prompts = PromptEncoder(cfg)
+        self.waypoint_head = WaypointDecoder(cfg)
+        self.world_model = WorldModel(cfg) if cfg.use_world_model else None
+        self._init_planner_weights()
+        self.ema_pathway = make_ema_copy(self.representation) if cfg.use_world_model else None
+
+    # --- weights ------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def _init_planner_weights(self) -> None:
+        """The one place planner weights are drawn (fixed order, so torch.manual_seed makes it reproducible).
+
+        Linears: truncated normal std 0.02, zero bias; convs (mask encoder): Kaiming normal, since a 1-channel
+        3x3 input has a fan-in of 9; LayerNorms: identity; learned queries and embeddings: normal std 0.02.
+        The PE towers are left to pe.py's init and the released checkpoints.
+        """
+        planner = [self.representation, self.prompts, self.waypoint_head]
+        if self.world_model is not None:
+            planner.append(self.world_model)
+        for part in planner:
+            for module in part.modules():
+                if isinstance(module, nn.Linear):
+                    nn.init.trunc_normal_(module.weight, std=_INIT_STD, a=-2 * _INIT_STD, b=2 * _INIT_STD)
+                    nn.init.zeros_(module.bias)
+                elif isinstance(module, nn.Conv2d):
+                    nn.init.kaiming_normal_(module.weight, nonlinearity="relu")
+                    nn.init.zeros_(module.bias)
+                elif isinstance(module, nn.LayerNorm):
+                    nn.init.ones_(module.weight)
+                    nn.init.zeros_(module.bias)
+                else:  # learned embeddings and queries held directly by a module (ParameterDict included)
+                    for param in module.parameters(recurse=False):
+                        nn.init.normal_(param, std=_INIT_STD)
+
+    @torch.no_grad()
+    def reset_ema(self) -> None:
+        """Restart the EMA target from the online pathway (after loading pretrained or new weights)."""
+        if self.ema_pathway is not None:
+            self.ema_pathway.load_state_dict(self.representation.state_dict())
+
+    def load_pretrained_vision(self, source: str | os.PathLike | dict) -> LoadReport:
+        """Fill the image encoder from a PE-Spatial checkpoint (path or state dict)."""
+        return load_vision_checkpoint(self.vision, source)
+
+    def load_pretrained_text(self, source: str | os.PathLike | dict) -> LoadReport:
+        """Fill the text tower from a PE-Core checkpoint (path or state dict)."""
+        return load_text_checkpoint(self.text, source)
+
+    def inference_modules(self) -> dict[str, nn.Module]:
+        """The submodules the three export graphs are built from, by attribute name."""
+        return {
+            "vision": self.vision,
+            "text": self.text,
+            "representation": self.representation,
+            "prompts": self.prompts,
+            "waypoint_head": self.waypoint_head,
+        }
+
+    def inference_named_parameters(self):
+        """(name, parameter) of every weight that is exported, named as in `self.named_parameters()`."""
+        for prefix, module in self.inference_modules().items():
+            for name, param in module.named_parameters():
+                yield f"{prefix}.{name}", param
+
+    def count_inference_parameters(self) -> int:
+        return sum(p.numel() for _, p in self.inference_named_parameters())
+
+    # --- forward pieces -------------------------------------------------------------------------------------
+    def image_features(self, images: torch.Tensor) -> torch.Tensor:
+        """images [b, v, 3, h, w] (normalised) -> vision tower output [b * v, 1 + p, W]."""
+        hw = self.cfg.image_size
+        check_input("images", images, (None, self.cfg.views, 3, hw, hw))
+        return self.vision(images.reshape(-1, 3, hw, hw))
+
+    def sparse_state(
+        self,
+        pathway: Representation,
+        frame_tokens: torch.Tensor,
+        prompt_tokens: torch.Tensor,
+        prompt_mask: torch.Tensor,
+        memory: torch.Tensor,
+        memory_age: torch.Tensor,
+        memory_valid: torch.Tensor,
+        intrinsics: torch.Tensor,
+        poses: torch.Tensor,
+        geometry_valid: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Run `pathway` (online or EMA) per view: frame_tokens [b*v, p, c] and contract-shaped inputs ->
+        (S_t [b, v * q, c], presence logits [b, v])."""
+        cfg = self.cfg
+        v, s, p, c, l = cfg.views, cfg.memory_slots, cfg.num_tokens, cfg.dim, cfg.prompt_length
+        check_input("prompt_tokens", prompt_tokens, (None, l, c))
+        check_input("prompt_mask", prompt_mask, (None, l), torch.bool)
+        check_input("memory", memory, (None, v, s, p, c))
+        check_input("memory_age", memory_age, (None, s))
+        check_input("memory_valid", memory_valid, (None, s), torch.bool)
+        check_input("intrinsics", intrinsics, (None, v, 4))
+        check_input("poses", poses, (None, v, 7))
+        check_input("geometry_valid", geometry_valid, (None,), torch.bool)
+
+        def per_view(x: torch.Tensor) -> torch.Tensor:  # [b, ...] -> [b * v, ...], view index fastest
+            return x[:, None].expand(-1, v, *x.shape[1:]).reshape(-1, *x.shape[1:])
+
+        state, presence = pathway(
+            frame_tokens,
+            per_view(prompt_tokens),  # [n, l, c]: every view reads the same prompt
+            per_view(prompt_mask),  # [n, l]
+            memory.reshape(-1, s, p, c),  # [n, s, p, c]
+            per_view(memory_age),  # [n, s]
+            per_view(memory_valid),  # [n, s]
+            intrinsics.reshape(-1, 4),  # [n, 4]
+            poses.reshape(-1, 7),  # [n, 7]
+            per_view(geometry_valid),  # [n]
+        )
+        return state.reshape(-1, v * cfg.num_queries, c), presence.reshape(-1, v)
+
+    def step(
+        self,
+        images: torch.Tensor,
+        prompt_tokens: torch.Tensor,
+        prompt_mask: torch.Tensor,
+        memory: torch.Tensor,
+        memory_age: torch.Tensor,
+        memory_valid: torch.Tensor,
+        intrinsics: torch.Tensor,
+        poses: torch.Tensor,
+        geometry_valid: torch.Tensor,
+    ) -> StepOutput:
+        """One control step on the step-graph inputs (model_config.STEP_INPUTS)."""
+        cfg = self.cfg
+        frame_tokens = self.representation.project(self.image_features(images))  # [n, p, c]
+        state, presence = self.sparse_state(
+            self.representation, frame_tokens, prompt_tokens, prompt_mask, memory, memory_age, memory_valid,
+            intrinsics, poses, geometry_valid,
+        )  # fmt: skip
+        waypoints = self.waypoint_head(state)  # [b, m, 2]
+        return StepOutput(waypoints, presence, frame_tokens.reshape(-1, cfg.views, cfg.num_tokens, cfg.dim), state)
+
+    def encode_text(
+        self, token_ids: torch.Tensor, noun_index: torch.Tensor, noun_mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """CLIP BPE ids [b, L] -> (prompt_tokens [b, l, c], prompt_mask [b, l])."""
+        j = self.cfg.max_text_nouns
+        check_input("token_ids", token_ids, (None, self.cfg.text.context_length), torch.int64)
+        check_input("noun_index", noun_index, (None, j), torch.int64)
+        check_input("noun_mask", noun_mask, (None, j), torch.bool)
+        tokens, pooled = self.text(token_ids)  # [b, L, width], [b, output_dim]
+        return self.prompts.encode_text(tokens, pooled, noun_index, noun_mask)
+
+    def encode_spatial(
+        self, box_roi: torch.Tensor, point_roi: torch.Tensor, mask: torch.Tensor, frame_tokens: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(box tokens [b, box_tokens, c], point tokens [b, point_tokens, c], mask anchor [b, p, c])."""
+        cfg = self.cfg
+        check_input("box_roi", box_roi, (None, cfg.dim, cfg.box_roi, cfg.box_roi))
+        check_input("point_roi", point_roi, (None, cfg.dim, cfg.point_roi, cfg.point_roi))
+        check_input("mask", mask, (None, 1, cfg.image_size, cfg.image_size))
+        check_input("frame_tokens", frame_tokens, (None, cfg.num_tokens, cfg.dim))
+        p = self.prompts
+        return p.encode_box(box_roi), p.encode_point(point_roi), p.encode_mask(mask, frame_tokens)
+
+
+# --- export wrappers: forward arguments = model_config *_INPUTS, outputs = *_OUTPUTS ----------------------------
+# Each holds the model as `self.model`, so the exported initializers carry the model's own parameter names.
+
+
+class StepGraph(nn.Module):
+    def __init__(self, model: USS):
+        super().__init__()
+        self.model = model
+
+    def forward(
+        self,
+        images: torch.Tensor,
+        prompt_tokens: torch.Tensor,
+        prompt_mask: torch.Tensor,
+        memory: torch.Tensor,
+        memory_age: torch.Tensor,
+        memory_valid: torch.Tensor,
+        intrinsics: torch.Tensor,
+        poses: torch.Tensor,
+        geometry_valid: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        out = self.model.step(
+            images, prompt_tokens, prompt_mask, memory, memory_age, memory_valid, intrinsics, poses, geometry_valid
+        )
+        return out.waypoints, out.presence_logits, out.frame_tokens
+
+
+class TextGraph(nn.Module):
+    def __init__(self, model: USS):
+        super().__init__()
+        self.model = model
+
+    def forward(
+        self, token_ids: torch.Tensor, noun_index: torch.Tensor, noun_mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.model.encode_text(token_ids, noun_index, noun_mask)
+
+
+class PromptGraph(nn.Module):
+    def __init__(self, model: USS):
+        super().__init__()
+        self.model = model
+
+    def forward(
+        self, box_roi: torch.Tensor, point_roi: torch.Tensor, mask: torch.Tensor, frame_tokens: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return self.model.encode_spatial(box_roi, point_roi, mask, frame_tokens)
