@@ -343,6 +343,17 @@ class SessionManager:
     def close(self, session: Session) -> None:
         self._remove(session)
 
+    def _remove(self, session: Session, expired: bool = False) -> None:
+        session.closed = True
+        if self._sessions.pop(session.id, None) is None:
+            return
+        if expired:
+            self._expired[session.id] = time.monotonic()
+            while len(self._expired) > 4096:
+                self._expired.popitem(last=False)
+            self.metrics.sessions_expired.inc()
+        self.metrics.sessions.set(len(self._sessions))
+
     # --- the protocol's operations, shared by the WebSocket and HTTP transports -------------------------
     def _parse_opening(self, msg: dict[str, Any], received: float) -> tuple[PromptSpec, StepRequest]:
         cfg = self.engine.config
@@ -432,14 +443,3 @@ def _echo(reply: dict[str, Any], msg: dict[str, Any]) -> dict[str, Any]:
     if msg.get(P.F_ID) is not None:
         reply[P.F_ID] = msg[P.F_ID]
     return reply
-
-    def _remove(self, session: Session, expired: bool = False) -> None:
-        session.closed = True
-        if self._sessions.pop(session.id, None) is None:
-            return
-        if expired:
-            self._expired[session.id] = time.monotonic()
-            while len(self._expired) > 4096:
-                self._expired.popitem(last=False)
-            self.metrics.sessions_expired.inc()
-        self.metrics.sessions.set(len(self._sessions))

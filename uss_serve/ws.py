@@ -121,8 +121,8 @@ class StreamConnection:
             self.metrics.requests.labels(transport="ws", type=kind if kind in P.CLIENT_TYPES else "unknown").inc()
             try:
                 self._dispatch(kind, msg, received)
-            except ProtocolError as err:
-                self._send_error(err, msg)
+            except Exception as exc:  # answered; the connection stays open for the next message
+                self._send_error(as_protocol_error(exc, f"a {kind[:40]} message"), msg)
 
     def _dispatch(self, kind: str, msg: dict[str, Any], received: float) -> None:
         if not self.manager.ready:
