@@ -30,6 +30,12 @@ ROLLOUT_STEPS = 20
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory: pytest.TempPathFactory) -> tuple[torch.nn.Module, dict[str, Path]]:
     model, provenance = build_model("tiny", seed=0)
+    # Fresh init has many identical tensors (zero biases, unit norms) which the exporter stores once; jitter
+    # every weight so each parameter is distinct and the weight-count check below is exact.
+    gen = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for param in model.parameters():
+            param.add_(0.01 * torch.randn(param.shape, generator=gen))
     paths = export_model(model, tmp_path_factory.mktemp("onnx") / "uss.onnx", provenance)
     return model, paths
 
@@ -105,7 +111,8 @@ def run_session(run, cfg: mc.USSConfig, prompt: str, frames: list[np.ndarray]) -
         return out
 
     if prompt == "text":
-        tp = ClipTokenizer(context_length=cfg.text.context_length).prompt("follow the woman in the red shirt", cfg.max_text_nouns)
+        tokenizer = ClipTokenizer(context_length=cfg.text.context_length)
+        tp = tokenizer.prompt("follow the woman in the red shirt", cfg.max_text_nouns)
         out = run(".text", {"token_ids": tp.token_ids[None], "noun_index": tp.noun_index[None],
                             "noun_mask": tp.noun_mask[None]})
         prompt_tokens, prompt_mask = out["prompt_tokens"], out["prompt_mask"]
@@ -215,8 +222,7 @@ def test_world_model_and_ema_are_not_exported(exported) -> None:
 
 def test_fp16_export_within_stated_tolerance(tmp_path: Path, exported) -> None:
     model32, paths32 = exported
-    model16, provenance = build_model("tiny", seed=0)
-    paths16 = export_model(model16, tmp_path / "uss16.onnx", provenance, fp16=True)
+    paths16 = export_model(model32, tmp_path / "uss16.onnx", {"weights": "seeded-random"}, fp16=True)
     assert json.loads(onnx.load(str(paths16[""])).metadata_props[0].value)["provenance"]["fp16"] is True
     frames = make_frames(model32.cfg, 5)
     for prompt in ("text", "box"):

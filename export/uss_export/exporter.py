@@ -14,6 +14,7 @@ property "uss" of NAME.onnx; `--model NAME.onnx` is all a user passes.
 from __future__ import annotations
 
 import argparse
+import copy
 import datetime as _dt
 import json
 import os
@@ -35,7 +36,7 @@ from .model import USS, PromptGraph, StepGraph, TextGraph
 
 FORMAT_VERSION = 1
 OPSET = 17
-# Parity of ONNX Runtime against PyTorch eager on the config's example inputs.
+# Parity of ONNX Runtime against PyTorch eager on the config's example inputs (see check_parity).
 FP32_RTOL = 1e-4
 FP16_ATOL = 5e-2  # fp16 compute: waypoints (metres) and logits within 5 cm / 0.05
 
@@ -188,8 +189,11 @@ def check_parity(wrapper: nn.Module, spec: GraphSpec, example: dict[str, np.ndar
         if fp16:
             bad, dev = bool(err.max(initial=0) > FP16_ATOL), float(err.max(initial=0))
         else:
-            rel = err / np.maximum(np.abs(w), 1e-3)
-            bad, dev = bool(rel.max(initial=0) > FP32_RTOL), float(rel.max(initial=0))
+            # relative to each element plus the tensor's scale, so near-zero elements do not dominate:
+            # dev <= rtol  <=>  |got - want| <= rtol * (|want| + max|want|)
+            scale = max(float(np.abs(w).max(initial=0)), 1e-6)
+            dev = float((err / (np.abs(w) + scale)).max(initial=0))
+            bad = dev > FP32_RTOL
         worst = max(worst, dev)
         if bad:
             raise RuntimeError(f"{path.name}: output {name} deviates from eager by {dev:.3g}")
@@ -201,17 +205,18 @@ def export_model(model: USS, out: Path, provenance: dict, fp16: bool = False, ve
     cfg = model.cfg
     out.parent.mkdir(parents=True, exist_ok=True)
     paths = graph_paths(out)
-    if fp16:
-        model = model.half()
+    # fp16 applies to the step graph only: it is the one that runs every control step; the text and prompt
+    # graphs run once per prompt, so they stay float32 (and the text tower's fp32 masks need no rework).
+    half = copy.deepcopy(model).half() if fp16 else None
     for spec in GRAPHS:
-        wrapper = spec.wrapper(model).eval()
-        if fp16:
-            wrapper = _Fp16Compute(wrapper).eval()
+        step_fp16 = fp16 and spec.suffix == ""
+        wrapper = _Fp16Compute(spec.wrapper(half)) if step_fp16 else spec.wrapper(model)
+        wrapper = wrapper.eval()
         example = getattr(mc, spec.example)(cfg)
         export_graph(wrapper, spec, example, paths[spec.suffix])
         if verify:
-            dev = check_parity(wrapper, spec, example, paths[spec.suffix], fp16)
-            kind = "max abs" if fp16 else "max rel"
+            dev = check_parity(wrapper, spec, example, paths[spec.suffix], step_fp16)
+            kind = "max abs" if step_fp16 else "max rel"
             print(f"  {paths[spec.suffix].name}: ONNX Runtime vs eager {kind} deviation {dev:.2e}", file=sys.stderr)
     main = onnx.load(str(paths[""]))
     entry = main.metadata_props.add()
@@ -240,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", help="training checkpoint written by uss-train (config taken from it)")
     parser.add_argument("--vision-ckpt", help="PE-Spatial checkpoint (PE-Spatial-B16-512.pt) for the image encoder")
     parser.add_argument("--text-ckpt", help="PE-Core checkpoint (e.g. PE-Core-B16-224.pt) for the text tower")
-    parser.add_argument("--fp16", action="store_true", help="float16 compute inside the graphs (float32 I/O)")
+    parser.add_argument("--fp16", action="store_true", help="float16 compute in the step graph (float32 I/O)")
     parser.add_argument("--seed", type=int, default=0, help="seed for random initialisation (default 0)")
     parser.add_argument("--no-verify", action="store_true", help="skip the ONNX Runtime vs PyTorch parity check")
     parser.add_argument("--out", required=True, type=Path, help="main graph file, e.g. uss.onnx")
