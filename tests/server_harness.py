@@ -52,8 +52,11 @@ def model_file() -> Path:
     out = Path(tempfile.mkdtemp(prefix="uss-test-model-")) / "uss-tiny.onnx"
     exe = shutil.which("uss-export")
     cmd = [exe] if exe else [sys.executable, "-m", "uss_export.exporter"]
-    subprocess.run([*cmd, "--config", "tiny", "--seed", "0", "--out", str(out)], check=True, capture_output=True,
-                   timeout=600)
+    done = subprocess.run(
+        [*cmd, "--config", "tiny", "--seed", "0", "--out", str(out)], capture_output=True, text=True, timeout=600
+    )
+    if done.returncode != 0:
+        raise RuntimeError(f"uss-export failed (install ./export, or set USS_TEST_MODEL):\n{done.stderr[-2000:]}")
     return out
 
 
@@ -164,10 +167,12 @@ class Reference:
         self.step_g = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         meta = json.loads(self.step_g.get_modelmeta().custom_metadata_map["uss"])
         self.cfg = cfg = USSConfig.from_dict(meta["config"])
-        self.text_g = ort.InferenceSession(str(path.parent / meta["graphs"]["text"]), opts,
-                                           providers=["CPUExecutionProvider"])
-        self.prompt_g = ort.InferenceSession(str(path.parent / meta["graphs"]["prompt"]), opts,
-                                             providers=["CPUExecutionProvider"])
+        self.text_g = ort.InferenceSession(
+            str(path.parent / meta["graphs"]["text"]), opts, providers=["CPUExecutionProvider"]
+        )
+        self.prompt_g = ort.InferenceSession(
+            str(path.parent / meta["graphs"]["prompt"]), opts, providers=["CPUExecutionProvider"]
+        )
         self.pre = meta["preprocess"]
         self.limits = limits or VelocityLimits()
         self.tokenizer = ClipTokenizer(context_length=cfg.text.context_length)
@@ -181,16 +186,25 @@ class Reference:
 
     def _images(self, frames: list) -> tuple[np.ndarray, list[tuple[int, int]]]:
         decoded = [core.decode_jpeg(f) if isinstance(f, bytes) else f for f in frames]
-        images = core.preprocess(decoded, tuple(self.pre["size"]), tuple(self.pre["mean"]), tuple(self.pre["std"]),
-                                 antialias=self.pre["resize"] == "bilinear-antialias")
+        images = core.preprocess(
+            decoded,
+            tuple(self.pre["size"]),
+            tuple(self.pre["mean"]),
+            tuple(self.pre["std"]),
+            antialias=self.pre["resize"] == "bilinear-antialias",
+        )
         return images[None], [f.shape[:2] for f in decoded]  # [1, v, 3, h, w]
 
     def _run_step(self, images: np.ndarray, tokens, mask, valid=None) -> dict[str, np.ndarray]:
         feeds = {
-            "images": images, "prompt_tokens": tokens[None], "prompt_mask": mask[None],
-            "memory": np.array(self.bank.storage())[None], "memory_age": np.array(self.bank.ages())[None],
+            "images": images,
+            "prompt_tokens": tokens[None],
+            "prompt_mask": mask[None],
+            "memory": np.array(self.bank.storage())[None],
+            "memory_age": np.array(self.bank.ages())[None],
             "memory_valid": np.array(self.bank.valid())[None] if valid is None else valid,
-            "intrinsics": self.intrinsics[None], "poses": self.poses[None],
+            "intrinsics": self.intrinsics[None],
+            "poses": self.poses[None],
             "geometry_valid": np.array([self.geometry]),
         }
         names = [o.name for o in self.step_g.get_outputs()]
@@ -205,20 +219,26 @@ class Reference:
         kind = prompt["type"]
         if kind == "text":
             tp = self.tokenizer.prompt(prompt["text"], cfg.max_text_nouns)
-            out = self.text_g.run(None, {"token_ids": tp.token_ids[None], "noun_index": tp.noun_index[None],
-                                         "noun_mask": tp.noun_mask[None]})
+            out = self.text_g.run(
+                None,
+                {"token_ids": tp.token_ids[None], "noun_index": tp.noun_index[None], "noun_mask": tp.noun_mask[None]},
+            )
             names = [o.name for o in self.text_g.get_outputs()]
             out = dict(zip(names, out, strict=True))
             self.tokens, self.mask = out["prompt_tokens"][0], out["prompt_mask"][0]
         else:
             view = prompt.get("view", 0)
             fh, fw = sizes[view]
-            unprompted = self._run_step(images, np.zeros((l, c), np.float32), np.zeros(l, bool),
-                                        valid=np.zeros((1, cfg.memory_slots), bool))
+            unprompted = self._run_step(
+                images, np.zeros((l, c), np.float32), np.zeros(l, bool), valid=np.zeros((1, cfg.memory_slots), bool)
+            )
             ftok = unprompted["frame_tokens"][0, view]  # [p, c]
-            feeds = {"box_roi": np.zeros((1, c, cfg.box_roi, cfg.box_roi), np.float32),
-                     "point_roi": np.zeros((1, c, cfg.point_roi, cfg.point_roi), np.float32),
-                     "mask": np.zeros((1, 1, hw, hw), np.float32), "frame_tokens": ftok[None]}
+            feeds = {
+                "box_roi": np.zeros((1, c, cfg.box_roi, cfg.box_roi), np.float32),
+                "point_roi": np.zeros((1, c, cfg.point_roi, cfg.point_roi), np.float32),
+                "mask": np.zeros((1, 1, hw, hw), np.float32),
+                "frame_tokens": ftok[None],
+            }
             sx, sy = hw / fw, hw / fh
             if kind == "mask":
                 levels = np.where(np.asarray(prompt["mask"]) != 0, 255, 0).astype(np.uint8)
@@ -234,9 +254,15 @@ class Reference:
                     half = cfg.point_box_px / 2
                     box = [x * sx - half, y * sy - half, x * sx + half, y * sy + half]
                     side = cfg.point_roi
-                feeds[f"{kind}_roi"] = core.roi_align(ftok, (cfg.grid, cfg.grid), np.array([box], np.float32),
-                                                      (side, side), spatial_scale=1 / cfg.vision.patch_size,
-                                                      sampling_ratio=cfg.roi_sampling_ratio, aligned=cfg.roi_aligned)
+                feeds[f"{kind}_roi"] = core.roi_align(
+                    ftok,
+                    (cfg.grid, cfg.grid),
+                    np.array([box], np.float32),
+                    (side, side),
+                    spatial_scale=1 / cfg.vision.patch_size,
+                    sampling_ratio=cfg.roi_sampling_ratio,
+                    aligned=cfg.roi_aligned,
+                )
             names = [o.name for o in self.prompt_g.get_outputs()]
             out = dict(zip(names, self.prompt_g.run(names, feeds), strict=True))
             self.tokens, self.mask = np.zeros((l, c), np.float32), np.zeros(l, bool)
@@ -277,15 +303,28 @@ class Reference:
             plan = np.zeros((0, 2)) if self.plan is None else self._dead_reckon(self.plan, self.command, dt)[1:]
         if len(plan):
             lim = self.limits
-            command = np.array(core.waypoints_to_velocity(
-                plan, self.cfg.waypoint_dt, max_forward=lim.max_forward, max_backward=lim.max_backward,
-                max_lateral=lim.max_lateral, max_yaw_rate=lim.max_yaw_rate,
-                previous=None if self.command is None else tuple(self.command), dt=dt))
+            command = np.array(
+                core.waypoints_to_velocity(
+                    plan,
+                    self.cfg.waypoint_dt,
+                    max_forward=lim.max_forward,
+                    max_backward=lim.max_backward,
+                    max_lateral=lim.max_lateral,
+                    max_yaw_rate=lim.max_yaw_rate,
+                    previous=None if self.command is None else tuple(self.command),
+                    dt=dt,
+                )
+            )
         else:
             command = np.zeros(3)
         self.plan, self.command, self.timestamp, self.first = plan, command, timestamp, False
-        return {"waypoints": waypoints, "presence": presence.astype(np.float32), "velocity": command,
-                "plan": plan, "fallback": fallback}
+        return {
+            "waypoints": waypoints,
+            "presence": presence.astype(np.float32),
+            "velocity": command,
+            "plan": plan,
+            "fallback": fallback,
+        }
 
     @staticmethod
     def _dead_reckon(plan: np.ndarray, command, dt) -> np.ndarray:
@@ -296,7 +335,10 @@ class Reference:
         if abs(wz) < 1e-9:
             d = np.array([vx * dt, vy * dt])
         else:
-            d = np.array([vx * math.sin(th) - vy * (1 - math.cos(th)), vx * (1 - math.cos(th)) + vy * math.sin(th)]) / wz
+            d = (
+                np.array([vx * math.sin(th) - vy * (1 - math.cos(th)), vx * (1 - math.cos(th)) + vy * math.sin(th)])
+                / wz
+            )
         rot = np.array([[math.cos(th), math.sin(th)], [-math.sin(th), math.cos(th)]])  # R(-th)
         return (plan - d) @ rot.T
 

@@ -95,8 +95,12 @@ def test_http_session_matches_reference(server, views, kind):
         sid, secret = reply["session_id"], reply["secret"]
         for i in range(1, STEPS + 1):
             frames = _frames(views, 20 + i)
-            status, got = http_post(client, f"{P.HTTP_SESSIONS}/{sid}/step",
-                                    P.step_message(frames, 5.0 + 0.1 * i, seq=i, epoch=0), secret=secret)
+            status, got = http_post(
+                client,
+                f"{P.HTTP_SESSIONS}/{sid}/step",
+                P.step_message(frames, 5.0 + 0.1 * i, seq=i, epoch=0),
+                secret=secret,
+            )
             assert status == 200
             assert_result_matches(got, ref.step(frames, 5.0 + 0.1 * i))
         r = client.delete(f"{P.HTTP_SESSIONS}/{sid}", headers={P.SECRET_HEADER: secret})
@@ -132,6 +136,7 @@ def test_json_bodies_work_for_small_messages(server, views):
         assert r.status_code == 201, r.text
         reply = r.json()
         assert len(reply["result"]["waypoints"]) == model_config(model_file()).num_waypoints
-        r = client.post(f"{P.HTTP_SESSIONS}/{reply['session_id']}/reset", json={},
-                        headers={P.SECRET_HEADER: reply["secret"]})
+        r = client.post(
+            f"{P.HTTP_SESSIONS}/{reply['session_id']}/reset", json={}, headers={P.SECRET_HEADER: reply["secret"]}
+        )
         assert r.status_code == 200 and r.json() == {"type": "reset", "epoch": 1}
