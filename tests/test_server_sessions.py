@@ -128,8 +128,8 @@ def test_latest_frame_wins(server, views):
     assert _metric(metrics, "uss_frames_dropped_total") >= len(dropped)
 
 
-def test_concurrent_sessions_are_isolated(server, views):
-    """Three robots step at once (one resets midway); each gets exactly its own reference's results."""
+def _run_robots(server: ServerProcess, views: int) -> None:
+    """Three robots step at once (one resets midway); each must get exactly its own reference's results."""
     prompts = [
         P.text_prompt("the person with a red backpack"),
         P.box_prompt(5, 5, 60, 60, view=views - 1),
@@ -141,10 +141,8 @@ def test_concurrent_sessions_are_isolated(server, views):
         try:
             ref = Reference()
             with WsClient(server) as ws:
-                assert_result_matches(
-                    _start(ws, views, prompts[k], seed=100 * k)["result"],
-                    ref.open(prompts[k], _frames(views, 100 * k), 0.0),
-                )
+                start = _start(ws, views, prompts[k], seed=100 * k)
+                assert_result_matches(start["result"], ref.open(prompts[k], _frames(views, 100 * k), 0.0))
                 epoch, seq = 0, 0
                 for i in range(1, 5):
                     if k == 1 and i == 3:
@@ -153,9 +151,8 @@ def test_concurrent_sessions_are_isolated(server, views):
                         seq = 0
                     seq += 1
                     frames = _frames(views, 100 * k + i)
-                    assert_result_matches(
-                        ws.request(P.step_message(frames, 0.1 * i, seq, epoch)), ref.step(frames, 0.1 * i)
-                    )
+                    got = ws.request(P.step_message(frames, 0.1 * i, seq, epoch))
+                    assert_result_matches(got, ref.step(frames, 0.1 * i))
         except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
             failures.append(exc)
 
@@ -165,6 +162,18 @@ def test_concurrent_sessions_are_isolated(server, views):
     for t in threads:
         t.join(timeout=120)
     assert not failures, failures
+
+
+def test_concurrent_sessions_are_isolated(server, views):
+    _run_robots(server, views)
+
+
+def test_batched_steps_match_reference(views):
+    """--batch-max 3: waiting sessions are stepped in one graph call, with the same results as alone."""
+    with ServerProcess("--batch-max", "3") as srv:
+        _run_robots(srv, views)
+        text = httpx.get(srv.http + "/metrics").text
+    assert _metric(text, "uss_batch_size_sum") > _metric(text, "uss_batch_size_count")  # some calls held > 1
 
 
 def test_one_session_cannot_reach_another(server, views):

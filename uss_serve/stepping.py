@@ -141,6 +141,24 @@ def parse_geometry(msg: dict[str, Any], views: int) -> tuple[np.ndarray | None, 
     return intr, poses
 
 
+def dead_reckon(points: np.ndarray, command, dt: float) -> np.ndarray:
+    """Points [k, 2] of the robot frame of dt seconds ago, in the robot frame now.
+
+    The robot is taken to have driven `command` = (vx m/s, vy m/s, yaw rate rad/s), constant, for dt seconds
+    (exact SE(2) integration); a point p of the old frame is R(-dtheta) (p - d) in the new one.
+    """
+    vx, vy, wz = (float(c) for c in command)
+    theta = wz * dt
+    if abs(wz) < 1e-9:
+        dx, dy = vx * dt, vy * dt
+    else:
+        dx = (vx * math.sin(theta) - vy * (1 - math.cos(theta))) / wz
+        dy = (vx * (1 - math.cos(theta)) + vy * math.sin(theta)) / wz
+    c, s = math.cos(theta), math.sin(theta)
+    rel = np.asarray(points, np.float64) - np.array([dx, dy])
+    return np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], axis=1)
+
+
 # --- the session's model state ---------------------------------------------------------------------------
 
 
@@ -291,25 +309,12 @@ class TrackState:
 
     # --- fallback and velocity -------------------------------------------------------------------------
     def _fallback_plan(self, dt: float | None) -> np.ndarray:
-        """The previous plan, dead-reckoned into the current robot frame and shifted by one waypoint.
-
-        The robot is taken to have driven the last command (vx, vy, yaw rate), constant, for dt seconds
-        (exact SE(2) integration); each waypoint p of the old frame is R(-dtheta) (p - d) in the new one.
-        """
+        """The previous plan, dead-reckoned into the current robot frame and shifted by one waypoint."""
         if self.plan is None or len(self.plan) == 0:
             return np.zeros((0, 2), np.float32)
         plan = self.plan.astype(np.float64)
         if self.command is not None and dt is not None:
-            vx, vy, wz = self.command
-            theta = wz * dt
-            if abs(wz) < 1e-9:
-                dx, dy = vx * dt, vy * dt
-            else:
-                dx = (vx * math.sin(theta) - vy * (1 - math.cos(theta))) / wz
-                dy = (vx * (1 - math.cos(theta)) + vy * math.sin(theta)) / wz
-            c, s = math.cos(theta), math.sin(theta)
-            shifted = plan - np.array([dx, dy])
-            plan = np.stack([c * shifted[:, 0] + s * shifted[:, 1], -s * shifted[:, 0] + c * shifted[:, 1]], axis=1)
+            plan = dead_reckon(plan, self.command, dt)
         return plan[1:].astype(np.float32)
 
     def _velocity(self, plan: np.ndarray, dt: float | None) -> np.ndarray:
