@@ -169,9 +169,25 @@ def test_concurrent_sessions_are_isolated(server, views):
 
 
 def test_batched_steps_match_reference(views):
-    """--batch-max 3: waiting sessions are stepped in one graph call, with the same results as alone."""
+    """--batch-max 3: sessions waiting together are stepped in one graph call, with the same results as alone.
+
+    Each round sends one step per session back to back: the first runs at once, the other two arrive within a
+    millisecond while it runs, and the worker takes them together."""
+    prompts = [P.text_prompt("a child"), P.box_prompt(5, 5, 60, 60), P.point_prompt(100, 20)]
     with ServerProcess("--batch-max", "3") as srv:
-        _run_robots(srv, views)
+        clients = [WsClient(srv) for _ in prompts]
+        refs = [Reference() for _ in prompts]
+        for k, (ws, ref) in enumerate(zip(clients, refs, strict=True)):
+            assert_result_matches(
+                _start(ws, views, prompts[k], seed=k)["result"], ref.open(prompts[k], _frames(views, k), 0.0)
+            )
+        for i in range(1, 4):
+            for k, ws in enumerate(clients):
+                ws.send(P.step_message(_frames(views, 10 * k + i), 0.1 * i, i, 0))
+            for k, (ws, ref) in enumerate(zip(clients, refs, strict=True)):
+                assert_result_matches(ws.recv(), ref.step(_frames(views, 10 * k + i), 0.1 * i))
+        for ws in clients:
+            ws.close()
         text = httpx.get(srv.http + "/metrics").text
     assert _metric(text, "uss_batch_size_sum") > _metric(text, "uss_batch_size_count")  # some calls held > 1
 
