@@ -1,0 +1,139 @@
+"""`uss-eval`: closed-loop evaluation of uss-serve (or a baseline) on the simulated EVT-Bench-style splits.
+
+uss-eval --server ws://127.0.0.1:8000 --split dt --prompt box --episodes 20 --seed 0 --video dt_box.mp4
+uss-eval --policy teacher --split stt --prompt text --episodes 50
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .episodes import MAX_STEPS, SPLITS
+from .evaluate import format_table, run_split, write_report
+from .metrics import aggregate
+from .policies import POLICIES, make_policy
+from .sim_robot import SimRobot
+
+PROMPTS = ("text", "point", "box", "mask")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="uss-eval",
+        description="Run episodes of the simulated tracking benchmark closed-loop and print SR/TR/CR "
+        "(EVT-Bench definitions). With --server the robot streams its cameras to a running uss-serve over the "
+        "real protocol; --policy teacher|csrt|still runs a baseline without a server.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--server", default=None, help="uss-serve WebSocket address, e.g. ws://127.0.0.1:8000")
+    p.add_argument("--policy", choices=POLICIES, default=None, help="default: server when --server is given")
+    p.add_argument("--split", choices=SPLITS, default="stt")
+    p.add_argument("--prompt", choices=PROMPTS, default="box")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0, help="episode i uses episode seed SEED + i")
+    p.add_argument("--views", type=int, choices=(1, 3), default=3, help="3: front, left, right; 1: front")
+    p.add_argument(
+        "--image-size",
+        type=int,
+        default=None,
+        help="render size in pixels (default: the server's model input, else 128)",
+    )
+    p.add_argument("--max-steps", type=int, default=MAX_STEPS, help="episode cap in 0.1 s steps")
+    p.add_argument("--video", default=None, help="write the first episode as .mp4 or .gif")
+    p.add_argument(
+        "--table",
+        default=None,
+        help="write the table to PATH.md and PATH.json (default: eval_<policy>_<split>_<prompt>)",
+    )
+    p.add_argument("--token", default=None, help="bearer token of the server, if it needs one")
+    p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for a server reply")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    policy_name = args.policy or ("server" if args.server else None)
+    if policy_name is None:
+        parser.error("give --server ws://HOST:PORT, or --policy teacher|csrt|still")
+    if policy_name == "server" and not args.server:
+        parser.error("--policy server needs --server ws://HOST:PORT")
+    if args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
+    if args.video and not args.video.lower().endswith((".mp4", ".gif")):
+        parser.error(f"--video must end in .mp4 or .gif, got {args.video!r}")
+    if policy_name == "csrt" and args.prompt == "text":
+        parser.error("--policy csrt needs a spatial prompt (box, point or mask): CSRT starts from a box")
+    if args.split == "at" and args.prompt != "text":
+        print(
+            "uss-eval: note: AT is meant for text prompts (a spatial prompt already grounds the twin)", file=sys.stderr
+        )
+    try:
+        policy = (
+            make_policy(policy_name, url=args.server, timeout=args.timeout, token=args.token)
+            if policy_name == "server"
+            else make_policy(policy_name)
+        )
+    except ValueError as exc:
+        parser.error(str(exc))
+    size = args.image_size
+    if size is None and policy_name == "server":
+        size = _server_input_size(policy)
+    robot = SimRobot(
+        views=args.views,
+        image_size=size or 128,
+        max_steps=args.max_steps,
+        render_frames=policy_name in ("server", "csrt") or bool(args.video),
+    )
+    try:
+        results = run_split(
+            robot, policy, args.split, args.prompt, args.episodes, args.seed, args.video, progress=not args.no_progress
+        )
+    except (OSError, TimeoutError) as exc:
+        print(f"uss-eval: error: cannot reach the server at {args.server}: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        print(f"uss-eval: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        robot.close()
+    metrics = aggregate(results)
+    table = format_table(results, metrics, policy_name, args.split, args.prompt, args.views)
+    print(table)
+    md, js = write_report(
+        args.table or f"eval_{policy_name}_{args.split}_{args.prompt}",
+        results,
+        metrics,
+        policy_name,
+        args.split,
+        args.prompt,
+        args.views,
+    )
+    print(
+        f"SR {metrics.sr:.1f}  TR {metrics.tr:.1f}  CR {metrics.cr:.1f}  ({metrics.episodes} episodes); "
+        f"table: {md}, {js}" + (f"; video: {args.video}" if args.video else "")
+    )
+    return 0
+
+
+def _server_input_size(policy) -> int | None:
+    """The model's input size from the server's metadata (one short connection)."""
+    from uss_client import codec
+    from websockets.sync.client import connect
+
+    headers = {"Authorization": f"Bearer {policy.token}"} if policy.token else None
+    try:
+        with connect(policy.url, additional_headers=headers, open_timeout=policy.timeout, max_size=None) as ws:
+            meta = codec.unpackb(ws.recv(timeout=policy.timeout))
+    except OSError:
+        return None  # the run itself reports the connection error
+    size = meta.get("input_size")
+    return int(size[0]) if isinstance(size, list | tuple) and size else None
+
+
+if __name__ == "__main__":
+    sys.exit(main())
