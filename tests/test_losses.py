@@ -1,0 +1,90 @@
+"""The training objective against values worked out by hand (paper eqs. 11, 13, 14)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from uss_export.losses import presence_loss, uss_loss, waypoint_loss, world_model_loss
+
+
+def test_waypoint_loss_is_l1_over_2m_then_batch_mean() -> None:
+    pred = torch.tensor([[[1.0, 2.0], [0.0, 0.0]], [[0.5, 0.5], [0.5, 0.5]]])  # [b=2, m=2, 2]
+    target = torch.tensor([[[0.0, 0.0], [1.0, -1.0]], [[0.5, 0.5], [0.5, 0.5]]])
+    # sample 0: |1| + |2| + |-1| + |1| = 5, / (2 * 2) = 1.25; sample 1: 0; mean 0.625
+    assert waypoint_loss(pred, target).item() == pytest.approx(0.625)
+    m = 5
+    pred, target = torch.zeros(1, m, 2), torch.full((1, m, 2), 0.3)
+    assert waypoint_loss(pred, target).item() == pytest.approx(0.3)  # 10 * 0.3 / (2 * 5)
+
+
+def test_presence_loss_is_binary_cross_entropy_mean_over_views() -> None:
+    logits = torch.tensor([[0.0, 2.0, -1.0]])
+    visible = torch.tensor([[True, False, True]])
+    # -log sigmoid(0), -log(1 - sigmoid(2)) = log(1 + e^2), -log sigmoid(-1) = log(1 + e)
+    want = (math.log(2.0) + math.log(1 + math.e**2) + math.log(1 + math.e)) / 3
+    assert presence_loss(logits, visible).item() == pytest.approx(want, rel=1e-6)
+    assert presence_loss(logits, visible.float()).item() == pytest.approx(want, rel=1e-6)
+
+
+def _layer_norm(x: np.ndarray, eps: float = 1e-5) -> np.ndarray:
+    return (x - x.mean(-1, keepdims=True)) / np.sqrt(x.var(-1, keepdims=True) + eps)
+
+
+def _smooth_l1(d: np.ndarray, beta: float) -> np.ndarray:
+    return np.where(np.abs(d) < beta, 0.5 * d * d / beta, np.abs(d) - 0.5 * beta)
+
+
+@pytest.mark.parametrize("beta", [1.0, 4.0])
+def test_world_model_loss_is_smooth_l1_of_layer_normed_tokens(beta: float) -> None:
+    # Two-channel tokens normalise to (-1, 1) or (1, -1): opposite signs differ by 2 in each channel, so the
+    # per-element loss is |2| - beta/2 = 1.5 for beta 1 and 0.5 * 4 / beta = 0.5 for beta 4.
+    pred = torch.tensor([[[0.0, 2.0], [5.0, 7.0]]])  # [b=1, n=2, c=2]
+    target = torch.tensor([[[3.0, 1.0], [1.0, 3.0]]])  # token 0 flipped, token 1 same order
+    per_elem = 2 / math.sqrt(1 + 1e-5)
+    want = (2 * float(_smooth_l1(np.array(per_elem), beta)) + 2 * 0.0) / 4  # mean over n * c
+    assert world_model_loss(pred, target, beta).item() == pytest.approx(want, rel=1e-5)
+    # a wider random case against the formula written out in numpy
+    rng = np.random.default_rng(0)
+    p, t = rng.standard_normal((2, 6, 8)), 3 * rng.standard_normal((2, 6, 8)) + 1
+    want = _smooth_l1(_layer_norm(p) - _layer_norm(t), beta).mean()
+    got = world_model_loss(torch.tensor(p, dtype=torch.float32), torch.tensor(t, dtype=torch.float32), beta)
+    assert got.item() == pytest.approx(want, rel=1e-5)
+
+
+def test_world_model_loss_stops_the_gradient_at_the_target() -> None:
+    pred = torch.randn(2, 4, 8, requires_grad=True)
+    target = torch.randn(2, 4, 8, requires_grad=True)
+    world_model_loss(pred, target, 1.0).backward()
+    assert pred.grad is not None and pred.grad.abs().sum() > 0
+    assert target.grad is None
+
+
+def test_total_is_the_weighted_sum_and_terms_are_returned() -> None:
+    wp = (torch.zeros(1, 2, 2), torch.ones(1, 2, 2))  # L_wp = 4 / 4 = 1
+    pres = (torch.zeros(1, 3), torch.ones(1, 3))  # L_pres = log 2
+    wm = (torch.tensor([[[0.0, 2.0]]]), torch.tensor([[[2.0, 0.0]]]))  # L_wm = 2 / sqrt(1 + eps) - 0.5
+    terms = uss_loss(*wp, *pres, *wm, lambda_pres=0.05, lambda_wm=0.2, beta=1.0)
+    l_wm = 2 / math.sqrt(1 + 1e-5) - 0.5
+    assert terms.waypoint.item() == pytest.approx(1.0)
+    assert terms.presence.item() == pytest.approx(math.log(2))
+    assert terms.world_model.item() == pytest.approx(l_wm, rel=1e-5)
+    assert terms.total.item() == pytest.approx(1.0 + 0.05 * math.log(2) + 0.2 * l_wm, rel=1e-6)
+    assert set(terms.as_floats()) == {"total", "waypoint", "presence", "world_model"}
+    no_wm = uss_loss(*wp, *pres, None, None, lambda_pres=0.05, lambda_wm=0.2, beta=1.0)
+    assert no_wm.world_model.item() == 0.0
+    assert no_wm.total.item() == pytest.approx(1.0 + 0.05 * math.log(2), rel=1e-6)
+
+
+def test_mismatched_shapes_name_the_term() -> None:
+    with pytest.raises(ValueError, match="waypoints"):
+        waypoint_loss(torch.zeros(1, 10, 2), torch.zeros(1, 9, 2))
+    with pytest.raises(ValueError, match="presence"):
+        presence_loss(torch.zeros(1, 3), torch.zeros(1, 2))
+    with pytest.raises(ValueError, match="world model state"):
+        world_model_loss(torch.zeros(1, 30, 8), torch.zeros(1, 20, 8), 1.0)
+    with pytest.raises(ValueError, match="wm_pred, wm_target"):
+        uss_loss(torch.zeros(1, 2, 2), torch.zeros(1, 2, 2), torch.zeros(1, 3), torch.zeros(1, 3),
+                 torch.zeros(1, 2, 4), None, 0.05, 0.2, 1.0)  # fmt: skip

@@ -1,0 +1,251 @@
+"""Training utilities: freezing, param groups and learning rates, EMA update, memory bank, the window objective.
+
+A config smaller than `tiny` (64 px, 2-block encoder, 64-wide planner) keeps every step well under a second.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+import torch
+from uss_export import training as tr
+from uss_export.model import USS
+
+from uss_serve import model_config as mc
+
+SMALL = mc.get_config("tiny").replace(
+    name="small",
+    vision=mc.VisionConfig(image_size=64, patch_size=16, width=64, layers=2, heads=2, trainable_blocks=1),
+    text=mc.TextConfig(width=32, layers=1, heads=2, output_dim=32),
+    dim=64,
+    prompt_dim=64,
+    num_queries=4,
+    num_waypoints=4,
+    memory_length=2,
+    memory_heads=2,
+    fusion_heads=2,
+    decoder_heads=2,
+    wm_heads=2,
+    wm_ffn=128,
+    depth_bins=8,
+    mask_channels=4,
+    point_box_px=20.0,
+    lr=3e-4,
+)
+WINDOW = 3
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """Small tensors on a shared 2-core machine: with 2 intra-op threads and the other core busy, OpenMP's
+    spin-waits made a training step 25x slower (4.5 s against 0.18 s); one thread is the fast setting here."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def build(cfg: mc.USSConfig = SMALL) -> USS:
+    torch.manual_seed(0)
+    model = USS(cfg)
+    tr.apply_freezing(model)
+    return model
+
+
+def make_batch(cfg: mc.USSConfig, prompt_type: str = "box", b: int = 2, t: int = WINDOW) -> dict:
+    """Two distinguishable samples: different scenes, a straight and a curving path, the target in other views."""
+    g = torch.Generator().manual_seed(0)
+    v, hw, m = cfg.views, cfg.image_size, cfg.num_waypoints
+    scene = torch.rand(b, 1, v, 3, hw, hw, generator=g) * 2 - 1
+    images = (scene + 0.1 * torch.randn(b, t, v, 3, hw, hw, generator=g)).clamp(-1, 1)
+    s = 0.5 * torch.arange(1, m + 1, dtype=torch.float32)  # metres along the path
+    paths = torch.stack([torch.stack([s, 0 * s], -1), torch.stack([0.7 * s, 0.5 * s], -1)])[:b]  # [b, m, 2]
+    visibility = torch.zeros(b, t, v)
+    visibility[0, :, 0] = 1
+    visibility[1:, :, 1 % v] = 1
+    geometry = mc.example_step_inputs(cfg, batch=b)
+    text = mc.example_text_inputs(cfg, batch=b)
+    return dict(
+        images=images,
+        waypoints=paths[:, None].expand(b, t, m, 2).contiguous(),
+        visibility=visibility,
+        intrinsics=torch.from_numpy(geometry["intrinsics"]),
+        poses=torch.from_numpy(geometry["poses"]),
+        geometry_valid=torch.ones(b, dtype=torch.bool),
+        prompt_type=prompt_type,
+        box=torch.tensor([[10.0, 10.0, 40.0, 50.0], [20.0, 5.0, 60.0, 60.0]])[:b],
+        point=torch.tensor([[20.0, 30.0], [40.0, 40.0]])[:b],
+        mask=(torch.rand(b, 1, hw, hw, generator=g) > 0.5).float(),
+        token_ids=torch.from_numpy(text["token_ids"]),
+        noun_index=torch.from_numpy(text["noun_index"]),
+        noun_mask=torch.from_numpy(text["noun_mask"]),
+    )
+
+
+# --- freezing and param groups -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("blocks", [1, 2])
+def test_freezing_keeps_only_the_last_vision_blocks_trainable(blocks: int) -> None:
+    cfg = SMALL.replace(vision=dataclasses.replace(SMALL.vision, trainable_blocks=blocks))
+    model = build(cfg)
+    assert not any(p.requires_grad for p in model.text.parameters())
+    assert not any(p.requires_grad for p in model.ema_pathway.parameters())
+    layers = cfg.vision.layers
+    for name, p in model.vision.named_parameters():
+        index = int(name.split(".")[2]) if name.startswith("transformer.resblocks.") else -1
+        assert p.requires_grad == (index >= layers - blocks), name
+    for part in (model.representation, model.prompts, model.waypoint_head, model.world_model):
+        assert all(p.requires_grad for p in part.parameters())
+    with pytest.raises(ValueError, match="trainable_blocks"):
+        tr.apply_freezing(USS(SMALL.replace(vision=dataclasses.replace(SMALL.vision, trainable_blocks=3))))
+
+
+def test_param_groups_split_backbone_lr_and_weight_decay() -> None:
+    model = build()
+    groups = {g["name"]: g for g in tr.param_groups(model)}
+    assert set(groups) == {"backbone/decay", "backbone/no_decay", "planner/decay", "planner/no_decay"}
+    for name, g in groups.items():
+        assert g["lr"] == pytest.approx(SMALL.lr * (SMALL.backbone_lr_mult if name.startswith("backbone") else 1))
+        assert g["weight_decay"] == (SMALL.weight_decay if name.endswith("/decay") else 0.0)
+    names = [n for g in groups.values() for n in g["param_names"]]
+    trainable = [n for n, p in model.named_parameters() if p.requires_grad]
+    assert sorted(names) == sorted(trainable)  # every trainable parameter exactly once, nothing frozen
+    last = f"vision.transformer.resblocks.{SMALL.vision.layers - 1}"
+    assert f"{last}.attn.in_proj_weight" in groups["backbone/decay"]["param_names"]
+    assert f"{last}.ln_1.weight" in groups["backbone/no_decay"]["param_names"]
+    planner_no_decay = set(groups["planner/no_decay"]["param_names"])
+    for expected in ("representation.fusion.queries", "representation.memory.anchor_embed",
+                     "representation.decoder.presence_query", "prompts.box.grid_embed", "prompts.type_embed.text",
+                     "representation.proj.bias", "waypoint_head.norm.weight"):  # fmt: skip
+        assert expected in planner_no_decay, expected
+    assert "representation.proj.weight" in groups["planner/decay"]["param_names"]
+    assert all(p.ndim >= 2 for g in groups.values() if g["name"].endswith("/decay") for p in g["params"])
+
+
+def test_cosine_schedule_with_warmup_keeps_the_backbone_ratio() -> None:
+    model = build()
+    optimizer = tr.build_optimizer(model)
+    assert optimizer.defaults["betas"] == (0.9, 0.999) and optimizer.defaults["eps"] == 1e-8
+    scheduler = tr.cosine_schedule(optimizer, total_steps=10, warmup_steps=2)
+    lrs = []
+    for _ in range(12):
+        by_name = {g["name"]: g["lr"] for g in optimizer.param_groups}
+        assert by_name["backbone/decay"] == pytest.approx(SMALL.backbone_lr_mult * by_name["planner/decay"])
+        lrs.append(by_name["planner/decay"] / SMALL.lr)
+        optimizer.step()
+        scheduler.step()
+    # warm-up reaches 1 on its last step; the cosine starts at 1 and reaches 0 at total_steps
+    want = [0.5, 1.0] + [0.5 * (1 + math.cos(math.pi * k / 8)) for k in range(8)] + [0.0, 0.0]
+    assert lrs == pytest.approx(want, abs=1e-9)
+    with pytest.raises(ValueError, match="warmup_steps"):
+        tr.cosine_schedule(optimizer, total_steps=5, warmup_steps=5)
+
+
+# --- the memory bank ---------------------------------------------------------------------------------------------
+
+
+def test_memory_bank_follows_the_ring_buffer_convention() -> None:
+    cfg = SMALL.replace(memory_length=2)
+    p, c, v = cfg.num_tokens, cfg.dim, cfg.views
+    bank = tr.TorchMemoryBank(cfg, batch=1, like=torch.zeros(1))
+    memory, age, valid = bank.read()
+    assert memory.shape == (1, v, 3, p, c) and not valid.any()
+    frames = [torch.full((1, v, p, c), float(i)) for i in range(3)]
+    for frame in frames:
+        bank.push(frame)
+    memory, age, valid = bank.read()
+    # frame 2 overwrote slot 0 (age 1 = the previous push), frame 1 sits in slot 1 (age 2); no anchor yet
+    assert memory[0, 0, 0, 0, 0] == 2.0 and memory[0, 0, 1, 0, 0] == 1.0
+    assert age.tolist() == [[1.0, 2.0, 0.0]] and valid.tolist() == [[True, True, False]]
+    anchor = torch.full((1, v, p, c), 7.0, requires_grad=True)
+    bank.set_anchor(anchor)
+    bank.push(frames[0])
+    memory, age, valid = bank.read()
+    assert valid.tolist() == [[True, True, True]] and age.tolist() == [[2.0, 1.0, 1.0]]
+    assert memory.requires_grad  # the anchor keeps its graph (phi learns through it); ring slots are detached
+    zero = tr.TorchMemoryBank(cfg.replace(memory_length=0), batch=2, like=torch.zeros(1))
+    zero.push(frames[0].expand(2, -1, -1, -1))
+    memory, age, valid = zero.read()
+    assert memory.shape == (2, v, 1, p, c) and not valid.any()
+
+
+# --- one step ----------------------------------------------------------------------------------------------------
+
+
+def test_train_step_moves_trainable_weights_only_and_updates_the_ema_exactly() -> None:
+    cfg = SMALL.replace(ema_momentum=0.5)  # a large (1 - mu) makes the EMA move measurably in one step
+    model = build(cfg)
+    optimizer = tr.build_optimizer(model)
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    logs = tr.train_step(model, make_batch(cfg), optimizer)
+    assert all(math.isfinite(logs[k]) for k in ("total", "waypoint", "presence", "world_model", "grad_norm"))
+    assert logs["world_model"] > 0 and logs["lr"] == pytest.approx(cfg.lr)
+    after = dict(model.named_parameters())
+    for name, p in after.items():
+        if name.startswith(("text.", "vision.")) and not p.requires_grad:
+            assert torch.equal(p, before[name]), f"frozen {name} changed"
+    moved = [n for n, p in after.items() if p.requires_grad and not torch.equal(p, before[n])]
+    assert "vision.transformer.resblocks.1.mlp.c_fc.weight" in moved and "waypoint_head.out.weight" in moved
+    mu = cfg.ema_momentum
+    for name, online in model.representation.named_parameters():
+        ema_before, ema_after = before[f"ema_pathway.{name}"], after[f"ema_pathway.{name}"]
+        want = mu * ema_before + (1 - mu) * online.detach()
+        torch.testing.assert_close(ema_after, want, rtol=1e-6, atol=1e-8, msg=name)
+    proj = "proj.weight"
+    assert (after[f"ema_pathway.{proj}"] - before[f"ema_pathway.{proj}"]).abs().max() > 1e-5
+
+
+@pytest.mark.parametrize("prompt_type", mc.PROMPT_TYPES)
+def test_each_prompt_type_trains_its_own_encoder(prompt_type: str) -> None:
+    model = build()
+    terms = tr.window_loss(model, make_batch(SMALL, prompt_type))
+    terms.total.backward()
+    encoder = {"text": model.prompts.text, "box": model.prompts.box, "point": model.prompts.point,
+               "mask": model.prompts.mask}  # fmt: skip
+    for kind, module in encoder.items():
+        got_grad = any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
+        assert got_grad == (kind == prompt_type), kind
+    assert all(p.grad is None for p in model.text.parameters())  # the frozen tower is not even traced
+
+
+def test_world_model_target_comes_from_the_ema_pathway() -> None:
+    model = build()
+    batch = make_batch(SMALL)
+    with torch.no_grad():
+        base = tr.window_loss(model, batch)
+        for p in model.ema_pathway.decoder.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+        moved = tr.window_loss(model, batch)
+    assert moved.waypoint.item() == pytest.approx(base.waypoint.item(), rel=1e-6)
+    assert abs(moved.world_model.item() - base.world_model.item()) > 1e-4
+    single = tr.window_loss(model, make_batch(SMALL, t=1))  # no next frame in the window: no world-model term
+    assert single.world_model.item() == 0.0
+    plain = build(SMALL.replace(use_world_model=False))
+    assert tr.window_loss(plain, batch).world_model.item() == 0.0
+
+
+def test_bad_batches_name_the_field() -> None:
+    model = build()
+    batch = make_batch(SMALL)
+    with pytest.raises(ValueError, match="box: required"):
+        tr.window_loss(model, dict(batch, box=None))
+    with pytest.raises(ValueError, match="waypoints: expected shape"):
+        tr.window_loss(model, dict(batch, waypoints=batch["waypoints"][:, :, :2]))
+    with pytest.raises(ValueError, match="prompt_type"):
+        tr.window_loss(model, dict(batch, prompt_type="scribble"))
+    with pytest.raises(ValueError, match="prompt_view"):
+        tr.window_loss(model, dict(batch, prompt_view=torch.tensor([0, 5])))
+
+
+def test_a_tiny_batch_overfits() -> None:
+    model = build()
+    optimizer = tr.build_optimizer(model)
+    steps = 25
+    scheduler = tr.cosine_schedule(optimizer, total_steps=steps)
+    batch = make_batch(SMALL)
+    losses = [tr.train_step(model, batch, optimizer, scheduler)["total"] for _ in range(steps)]
+    assert losses[-1] < 0.5 * losses[0], losses
+    assert sum(losses[-5:]) < sum(losses[:5]), losses
