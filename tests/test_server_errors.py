@@ -2,10 +2,14 @@
 WebSocket (the connection stays open) and HTTP (4xx); no traceback or server path reaches a client; auth."""
 
 import io
+import shutil
+import subprocess
+import sys
 
 import httpx
 import msgpack
 import numpy as np
+import onnxruntime as ort
 import pytest
 import simplejpeg
 from PIL import Image
@@ -258,3 +262,50 @@ def test_codec_errors_reach_the_client_readably(server):
             "bad_dtype",
             "float64",
         )
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    exe = shutil.which("uss-serve")
+    cmd = [exe] if exe else [sys.executable, "-m", "uss_serve.cli"]
+    return subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=120)
+
+
+def test_cli_help_explains_every_flag():
+    done = _cli("--help")
+    assert done.returncode == 0
+    for flag in (
+        "--model",
+        "--host",
+        "--port",
+        "--device",
+        "--threads",
+        "--max-sessions",
+        "--session-idle-timeout",
+        "--token",
+        "--ssl-certfile",
+        "--ssl-keyfile",
+        "--max-payload-bytes",
+        "--batch-max",
+        "--max-forward",
+        "--max-backward",
+        "--max-lateral",
+        "--max-yaw-rate",
+        "--max-linear-accel",
+        "--max-yaw-accel",
+    ):
+        assert flag in done.stdout, flag
+
+
+def test_cli_refuses_what_it_cannot_serve(tmp_path):
+    done = _cli("--model", str(tmp_path / "missing.onnx"))
+    assert done.returncode == 2 and "no file at" in done.stderr
+    (tmp_path / "junk.onnx").write_bytes(b"not onnx")
+    done = _cli("--model", str(tmp_path / "junk.onnx"))
+    assert done.returncode == 2 and "cannot load" in done.stderr
+    done = _cli("--max-sessions", "0")
+    assert done.returncode == 2 and "max_sessions must be >= 1" in done.stderr
+    done = _cli("--ssl-certfile", "cert.pem")
+    assert done.returncode == 2 and "together" in done.stderr
+    if "CUDAExecutionProvider" not in ort.get_available_providers():
+        done = _cli("--model", str(model_file()), "--device", "cuda")
+        assert done.returncode == 2 and "no CUDAExecutionProvider" in done.stderr and "--device cpu" in done.stderr

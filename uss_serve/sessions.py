@@ -19,6 +19,7 @@ import dataclasses
 import functools
 import hmac
 import logging
+import re
 import secrets
 import threading
 import time
@@ -39,6 +40,7 @@ from uss_serve.stepping import Prepared, StepRequest, TrackState, parse_geometry
 from uss_serve.tokenizer import MAX_PROMPT_CHARS, ClipTokenizer
 
 log = logging.getLogger("uss_serve")
+MAX_QUEUED_OPS = 16  # per session: bounds what one client can park in the server
 
 
 # --- the worker thread -----------------------------------------------------------------------------------
@@ -235,6 +237,8 @@ class Session:
         return await op.future
 
     def _enqueue(self, op: _Op) -> None:
+        if len(self._ops) >= MAX_QUEUED_OPS:  # steps coalesce; only a flood of control messages gets here
+            raise ProtocolError("busy", f"{len(self._ops)} operations of this session are queued; wait for replies")
         self._ops.append(op)
         if self._drainer is None or self._drainer.done():
             self._drainer = asyncio.get_running_loop().create_task(self._drain())
@@ -415,7 +419,7 @@ class SessionManager:
                 "file": eng.path.name,
                 "config": cfg.name,
                 "untrained": eng.untrained,
-                "provenance": eng.provenance,
+                "provenance": _public(eng.provenance),
                 "tokenizer": eng.metadata["tokenizer"],
             },
             "views": cfg.views,
@@ -437,6 +441,11 @@ class SessionManager:
             "batch_max": st.batch_max,
             "auth": st.token is not None,
         }
+
+
+def _public(provenance: dict[str, Any]) -> dict[str, Any]:
+    """Provenance for clients: file names only, never the exporting machine's paths."""
+    return {k: re.split(r"[\\/]", v)[-1] if isinstance(v, str) else v for k, v in provenance.items()}
 
 
 def _echo(reply: dict[str, Any], msg: dict[str, Any]) -> dict[str, Any]:

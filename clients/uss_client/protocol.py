@@ -124,6 +124,7 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "stale_epoch": (409, "the message belongs to an epoch before the last reset/re-prompt"),
     "out_of_order": (409, "seq did not increase, or timestamp went backwards"),
     "too_many_sessions": (429, "the server holds its maximum number of sessions"),
+    "busy": (429, "too many operations of this session are queued; wait for replies"),
     "unauthorized": (401, "missing or wrong bearer token"),
     "payload_too_large": (413, "the message is larger than the server's limit"),
     "not_ready": (503, "the model is still loading or warming up"),
