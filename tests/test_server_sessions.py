@@ -208,6 +208,8 @@ def test_health_ready_and_metrics(server, views):
     with httpx.Client(base_url=server.http, timeout=60) as client:
         assert client.get("/v2/health/live").json() == {"live": True}
         assert client.get("/v2/health/ready").json() == {"ready": True}
+        paths = client.get("/openapi.json").json()["paths"]  # the HTTP part of the protocol, documented
+        assert {P.HTTP_SESSIONS, P.HTTP_SESSIONS + "/{session_id}/step", P.HTTP_MODEL} <= set(paths)
         meta = client.get(P.HTTP_MODEL).json()
         assert meta["views"] == views and meta["protocol_version"] == P.PROTOCOL_VERSION
         assert meta["model"]["untrained"] is True and set(meta["prompt_types"]) == set(P.PROMPT_TYPES)

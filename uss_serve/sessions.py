@@ -254,6 +254,8 @@ class Session:
                     result = await worker.submit(state=self.state, request=op.request)
                 else:
                     result = await worker.submit(fn=functools.partial(op.fn, self.state))
+            except asyncio.CancelledError:
+                raise
             except BaseException as exc:  # noqa: BLE001 - handed to the waiting request
                 if not op.future.done():
                     op.future.set_exception(exc)

@@ -169,7 +169,6 @@ class Prepared:
     request: StepRequest
     feeds: dict[str, np.ndarray]
     timing: dict[str, float]
-    started: float  # server clock when the worker took it
 
 
 class TrackState:
@@ -255,7 +254,7 @@ class TrackState:
             )
         timing = {"queue_ms": _ms(started - request.received)}
         self.decode_and_preprocess(request.frames, timing)
-        return Prepared(request, self._feeds(self.prompt.tokens, self.prompt.mask), timing, started)
+        return Prepared(request, self._feeds(self.prompt.tokens, self.prompt.mask), timing)
 
     def finish(self, prepared: Prepared, outputs: dict[str, np.ndarray], inference_s: float) -> dict[str, Any]:
         """Postprocess one session's slice of the step outputs (batch axis of 1) into a result message."""
@@ -370,7 +369,7 @@ class TrackState:
         if intrinsics is not None:
             self._set_geometry(intrinsics, poses, sizes)
         self._clear(new_epoch)
-        prepared = Prepared(request, self._feeds(prompt.tokens, prompt.mask), timing, started)
+        prepared = Prepared(request, self._feeds(prompt.tokens, prompt.mask), timing)
         t1 = time.perf_counter()
         outputs = self.engine.step(prepared.feeds)
         reply = self.finish(prepared, outputs, time.perf_counter() - t1)
