@@ -6,7 +6,8 @@
 
 Person 0 is always the target. The robot starts 1.5-3.0 m behind the target (its first walking
 direction, +-35 deg; any side when a wall is behind it) facing it with the heading perturbed within
-+-20 deg, as USS's spatial-prompt protocol does; `World.reset` redraws the start until the target is visible, so spatial prompts exist.
++-20 deg, as USS's spatial-prompt protocol does; `SimRobot.reset` redraws the start until the target is
+visible, so that every spatial prompt exists (for text prompts too, so all prompt types share episodes).
 """
 
 from __future__ import annotations

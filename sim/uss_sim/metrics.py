@@ -47,7 +47,8 @@ class VisibilityRule:
             raise ValueError(f"image_width must be > 0 pixels, got {image_width!r}")
         f = (image_width / 2) / math.tan(hfov / 2)
         scale = (f / _EVT_FOCAL) ** 2
-        return cls(_EVT_PIXELS[0] * scale, _EVT_PIXELS[1] * scale)
+        # Rounded so that tan(pi/4) != 1 in floating point does not move a bound by a pixel.
+        return cls(round(_EVT_PIXELS[0] * scale, 6), round(_EVT_PIXELS[1] * scale, 6))
 
     def visible(self, pixels: float) -> bool:
         return self.min_pixels <= pixels <= self.max_pixels

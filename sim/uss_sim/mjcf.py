@@ -59,9 +59,9 @@ def scene_mjcf(scene: SceneLayout, people: list[Appearance], rig: CameraRig) -> 
         rgba = f"{_v(*o.rgb)} 1"
         if isinstance(o, Box):
             pos, size = _v(o.cx, o.cy, o.height / 2), _v(o.hx, o.hy, o.height / 2)
-            statics.append(
-                f'<geom name="obst{k}" type="box" pos="{pos}" size="{size}" euler="0 0 {o.yaw:.4f}" rgba="{rgba}" {STATIC}/>'
-            )
+            euler = f"0 0 {o.yaw:.4f}"  # radians (compiler angle="radian")
+            attrs = f'pos="{pos}" size="{size}" euler="{euler}" rgba="{rgba}"'
+            statics.append(f'<geom name="obst{k}" type="box" {attrs} {STATIC}/>')
         elif isinstance(o, Cylinder):
             pos, size = _v(o.cx, o.cy, o.height / 2), _v(o.radius, o.height / 2)
             statics.append(f'<geom name="obst{k}" type="cylinder" pos="{pos}" size="{size}" rgba="{rgba}" {STATIC}/>')
@@ -94,7 +94,8 @@ def scene_mjcf(scene: SceneLayout, people: list[Appearance], rig: CameraRig) -> 
     <geom name="floor" type="plane" pos="{_v(scene.width / 2, scene.depth / 2, 0)}"
       size="{_v(scene.width / 2 + 1, scene.depth / 2 + 1, 0.1)}" material="floor" contype="0" conaffinity="0"/>
     <geom name="ceiling" type="box" pos="{_v(scene.width / 2, scene.depth / 2, WALL_HEIGHT + 0.05)}"
-      size="{_v(scene.width / 2 + 0.5, scene.depth / 2 + 0.5, 0.05)}" rgba="0.88 0.88 0.86 1" contype="0" conaffinity="0"/>
+      size="{_v(scene.width / 2 + 0.5, scene.depth / 2 + 0.5, 0.05)}" rgba="0.88 0.88 0.86 1"
+      contype="0" conaffinity="0"/>
     {"".join(statics)}
     {robot_mjcf(rig)}
     {bodies}

@@ -47,7 +47,8 @@ class ServerPolicy:
     def start(self, robot: SimRobot, prompt: str) -> None:
         self.close()
         headers = {"Authorization": f"Bearer {self.token}"} if self.token else None
-        self.ws = connect(self.url, additional_headers=headers, open_timeout=self.timeout, max_size=None)
+        # Entered as a context manager (websockets >= 15 warns otherwise); left in close().
+        self.ws = connect(self.url, additional_headers=headers, open_timeout=self.timeout, max_size=None).__enter__()
         self.metadata = P.raise_if_error(codec.unpackb(self.ws.recv(timeout=self.timeout)))
         views = self.metadata.get("views")
         if views != robot.views:
@@ -106,7 +107,7 @@ class ServerPolicy:
                 self.ws.send(codec.packb(P.close_message()))
             except Exception:  # noqa: BLE001 - closing a connection that already went is fine
                 pass
-            self.ws.close()
+            self.ws.__exit__(None, None, None)
             self.ws = None
 
 

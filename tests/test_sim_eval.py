@@ -1,0 +1,49 @@
+"""`uss-eval` end to end: baselines without a server, and a short closed loop through a real uss-serve
+process on a free loopback port over the real protocol."""
+
+import json
+
+import pytest
+from server_harness import ServerProcess
+from uss_sim.eval_cli import main
+
+
+def test_still_baseline_writes_table_and_video(tmp_path, capsys):
+    table, video = tmp_path / "still", tmp_path / "still.gif"
+    rc = main(["--policy", "still", "--split", "stt", "--prompt", "box", "--episodes", "2", "--seed", "3",
+               "--max-steps", "12", "--table", str(table), "--video", str(video), "--no-progress"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "SR " in out and "| stt | box | still | 2 |" in out
+    report = json.loads(table.with_suffix(".json").read_text())
+    assert [e["seed"] for e in report["episodes"]] == [3, 4]
+    assert all(e["steps"] <= 12 for e in report["episodes"])
+    assert video.stat().st_size > 1000
+
+
+def test_csrt_baseline_runs_on_a_box(tmp_path):
+    rc = main(["--policy", "csrt", "--split", "dt", "--prompt", "box", "--episodes", "1", "--max-steps", "10",
+               "--table", str(tmp_path / "csrt"), "--no-progress"])
+    assert rc == 0
+    assert json.loads((tmp_path / "csrt.json").read_text())["episodes"][0]["steps"] <= 10
+
+
+def test_bad_arguments_are_refused(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--split", "stt"])
+    assert exc.value.code == 2 and "--server" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--policy", "csrt", "--prompt", "text"])
+    with pytest.raises(SystemExit):
+        main(["--policy", "still", "--video", "out.avi"])
+
+
+def test_closed_loop_through_a_real_server(tmp_path, capsys):
+    with ServerProcess() as server:
+        rc = main(["--server", f"ws://{server.host}:{server.port}", "--split", "dt", "--prompt", "point",
+                   "--episodes", "1", "--max-steps", "6", "--table", str(tmp_path / "srv"),
+                   "--video", str(tmp_path / "srv.mp4"), "--no-progress"])
+    assert rc == 0, capsys.readouterr().err
+    report = json.loads((tmp_path / "srv.json").read_text())
+    assert report["policy"] == "server" and report["episodes"][0]["steps"] >= 1
+    assert (tmp_path / "srv.mp4").stat().st_size > 1000
