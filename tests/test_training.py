@@ -11,7 +11,9 @@ import math
 import pytest
 import torch
 from uss_export import training as tr
+from uss_export.losses import presence_loss, waypoint_loss
 from uss_export.model import USS
+from uss_export.prompts import pad_prompt, roi_align_tokens
 
 from uss_serve import model_config as mc
 
@@ -227,6 +229,47 @@ def test_world_model_target_comes_from_the_ema_pathway() -> None:
     assert tr.window_loss(plain, batch).world_model.item() == 0.0
 
 
+def test_window_matches_stepping_the_model_like_the_server() -> None:
+    """Context frames fill the memory, then each loss step equals a served step with the same ring buffer."""
+    cfg, k, t = SMALL, 2, 4
+    model = build(cfg).eval()
+    batch = make_batch(cfg, "box", t=t)
+    with torch.no_grad():
+        terms = tr.window_loss(model, dict(batch, context_frames=k))
+        geometry = {n: batch[n] for n in ("intrinsics", "poses", "geometry_valid")}
+        b, l = 2, cfg.prompt_length
+        bank = tr.TorchMemoryBank(cfg, b, like=torch.zeros(1))
+
+        def serve(frame: int, prompt_tokens: torch.Tensor, prompt_mask: torch.Tensor):
+            memory, age, valid = bank.read()
+            return model.step(batch["images"][:, frame], prompt_tokens, prompt_mask, memory, age, valid, **geometry)
+
+        # session start: the prompted view's frame tokens, RoIAlign, the prompt graph, as the server does
+        first = serve(0, torch.zeros(b, l, cfg.dim), torch.zeros(b, l, dtype=torch.bool)).frame_tokens[:, 0]
+        box_tokens = model.encode_spatial(
+            roi_align_tokens(first, batch["box"], cfg.box_roi, cfg),
+            torch.zeros(b, cfg.dim, cfg.point_roi, cfg.point_roi),
+            torch.zeros(b, 1, cfg.image_size, cfg.image_size),
+            first,
+        )[0]
+        prompt = pad_prompt(box_tokens, l)
+        wp, pres = [], []
+        for frame in range(t):
+            out = serve(frame, *prompt)
+            if frame >= k:
+                wp.append(waypoint_loss(out.waypoints, batch["waypoints"][:, frame]))
+                pres.append(presence_loss(out.presence_logits, batch["visibility"][:, frame]))
+            bank.push(out.frame_tokens)
+    assert terms.waypoint.item() == pytest.approx(torch.stack(wp).mean().item(), rel=1e-5)
+    assert terms.presence.item() == pytest.approx(torch.stack(pres).mean().item(), rel=1e-5)
+    # a context frame that is not the prompted one reaches the loss through the memory alone
+    other = batch["images"].clone()
+    other[:, 1] = -other[:, 1]
+    with torch.no_grad():
+        changed = tr.window_loss(model, dict(batch, images=other, context_frames=k))
+    assert abs(changed.waypoint.item() - terms.waypoint.item()) > 1e-5
+
+
 def test_bad_batches_name_the_field() -> None:
     model = build()
     batch = make_batch(SMALL)
@@ -236,6 +279,8 @@ def test_bad_batches_name_the_field() -> None:
         tr.window_loss(model, dict(batch, waypoints=batch["waypoints"][:, :, :2]))
     with pytest.raises(ValueError, match="prompt_type"):
         tr.window_loss(model, dict(batch, prompt_type="scribble"))
+    with pytest.raises(ValueError, match="context_frames"):
+        tr.window_loss(model, dict(batch, context_frames=WINDOW))
     with pytest.raises(ValueError, match="prompt_view"):
         tr.window_loss(model, dict(batch, prompt_view=torch.tensor([0, 5])))
 

@@ -52,6 +52,9 @@ class WindowBatch:
     token_ids: torch.Tensor | None = None  # [b, context] int64 CLIP BPE ids, for "text"
     noun_index: torch.Tensor | None = None  # [b, max_text_nouns] int64
     noun_mask: torch.Tensor | None = None  # [b, max_text_nouns] bool
+    # The first `context_frames` frames only fill the memory (encoder and projection, no gradient, no loss), so
+    # that a window can train with a full memory bank for the price of a few encoder passes.
+    context_frames: int = 0
 
     def validate(self, cfg: USSConfig) -> None:
         if self.images.dim() != 6:
@@ -65,6 +68,10 @@ class WindowBatch:
         check_input("intrinsics", self.intrinsics, (b, v, 4))
         check_input("poses", self.poses, (b, v, 7))
         check_input("geometry_valid", self.geometry_valid, (b,), torch.bool)
+        if not 0 <= self.context_frames < t:
+            raise ValueError(
+                f"context_frames: expected 0 <= context_frames < {t} (frames in the window), got {self.context_frames}"
+            )
         if self.prompt_type not in PROMPT_TYPES:
             raise ValueError(f"prompt_type: expected one of {PROMPT_TYPES}, got {self.prompt_type!r}")
         if self.prompt_view is not None:
@@ -256,18 +263,28 @@ def encode_window_prompt(
 
 
 def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
-    """The paper's objective averaged over the T steps of a window (world-model term over the first T - 1)."""
+    """The paper's objective averaged over the loss steps of a window (frames context_frames .. T-1); the
+    world-model term covers every loss step that has a next frame in the window."""
     if isinstance(batch, Mapping):
         batch = WindowBatch(**batch)
     cfg = model.cfg
     batch.validate(cfg)
     b, t_len, v = batch.images.shape[:3]
+    k = batch.context_frames
     p, c = cfg.num_tokens, cfg.dim
     geometry = (batch.intrinsics, batch.poses, batch.geometry_valid)
 
+    def encode(images: torch.Tensor) -> torch.Tensor:  # [b, t', v, 3, h, w] -> [b, t', v, 1+p, W]
+        return model.image_features(images.flatten(0, 1)).unflatten(0, (b, images.shape[1], v))
+
     # The image encoder sees all frames of the window at once; everything after it is causal in time.
-    features = model.image_features(batch.images.flatten(0, 1))  # [b*t*v, 1+p, W]
-    tokens = model.representation.project(features).reshape(b, t_len, v, p, c)  # [b, t, v, p, c]
+    parts = []
+    if k:
+        with torch.no_grad():
+            parts.append(encode(batch.images[:, :k]))
+    parts.append(encode(batch.images[:, k:]))
+    features = torch.cat(parts, dim=1)  # [b, t, v, 1+p, W]
+    tokens = model.representation.project(features.flatten(0, 2)).reshape(b, t_len, v, p, c)  # [b, t, v, p, c]
     prompt_tokens, prompt_mask, anchor = encode_window_prompt(model, batch, tokens[:, 0])
 
     bank = TorchMemoryBank(cfg, b, like=tokens)
@@ -275,6 +292,9 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
         bank.set_anchor(anchor)
     states, presences, plans, memories = [], [], [], []
     for t in range(t_len):
+        if t < k:  # context: the memory stores projected frame tokens, which do not depend on the memory
+            bank.push(tokens[:, t])
+            continue
         memory = bank.read()
         state, presence = model.sparse_state(
             model.representation, tokens[:, t].reshape(b * v, p, c), prompt_tokens, prompt_mask, *memory, *geometry
@@ -286,25 +306,26 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
         bank.push(tokens[:, t])
 
     wm_pred = wm_target = None
-    if model.world_model is not None and t_len > 1:
+    steps = t_len - k
+    if model.world_model is not None and steps > 1:
         wm_pred = model.world_model(
             torch.stack(states[:-1], dim=1).flatten(0, 1), torch.stack(plans[:-1], dim=1).flatten(0, 1)
-        )  # [b*(t-1), v*q, c]
-        with torch.no_grad():  # sg(.): the EMA target of step t is the EMA pathway on frame t+1 with its memory
+        )  # [b*(steps-1), v*q, c]
+        with torch.no_grad():  # sg(.): the EMA target of loss step i is the EMA pathway on the next frame
             ema = model.ema_pathway
-            ema_tokens = ema.project(features.detach()).reshape(b, t_len, v * p, c)  # [b, t, v*p, c]
+            ema_tokens = ema.project(features[:, k + 1 :].flatten(0, 2)).reshape(b, steps - 1, v * p, c)
             targets = [
-                model.sparse_state(ema, ema_tokens[:, t].reshape(b * v, p, c), prompt_tokens, prompt_mask,
-                                   *memories[t], *geometry)[0]
-                for t in range(1, t_len)
-            ]  # fmt: skip
-        wm_target = torch.stack(targets, dim=1).flatten(0, 1)  # [b*(t-1), v*q, c]
+                model.sparse_state(ema, ema_tokens[:, i].reshape(b * v, p, c), prompt_tokens, prompt_mask,
+                                   *memories[i + 1], *geometry)[0]
+                for i in range(steps - 1)
+            ]  # fmt: skip  # memories[i + 1]: the memory the online model saw at that next frame
+        wm_target = torch.stack(targets, dim=1).flatten(0, 1)  # [b*(steps-1), v*q, c]
 
     return uss_loss(
-        torch.stack(plans, dim=1).flatten(0, 1),  # [b*t, m, 2]
-        batch.waypoints.flatten(0, 1),
-        torch.stack(presences, dim=1).flatten(0, 1),  # [b*t, v]
-        batch.visibility.flatten(0, 1),
+        torch.stack(plans, dim=1).flatten(0, 1),  # [b*steps, m, 2]
+        batch.waypoints[:, k:].flatten(0, 1),
+        torch.stack(presences, dim=1).flatten(0, 1),  # [b*steps, v]
+        batch.visibility[:, k:].flatten(0, 1),
         wm_pred,
         wm_target,
         cfg.lambda_pres,
