@@ -196,12 +196,15 @@ class Reference:
         return images[None], [f.shape[:2] for f in decoded]  # [1, v, 3, h, w]
 
     def _run_step(self, images: np.ndarray, tokens, mask, valid=None) -> dict[str, np.ndarray]:
+        ages = np.array(self.bank.ages())[None]
+        if self.first and self.anchor is not None:
+            ages[0, -1] = 0.0  # a mask anchor is read at age 0 on the frame it was made from
         feeds = {
             "images": images,
             "prompt_tokens": tokens[None],
             "prompt_mask": mask[None],
             "memory": np.array(self.bank.storage())[None],
-            "memory_age": np.array(self.bank.ages())[None],
+            "memory_age": ages,
             "memory_valid": np.array(self.bank.valid())[None] if valid is None else valid,
             "intrinsics": self.intrinsics[None],
             "poses": self.poses[None],

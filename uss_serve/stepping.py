@@ -218,12 +218,17 @@ class TrackState:
         return [(f.shape[0], f.shape[1]) for f in decoded]
 
     def _feeds(self, prompt_tokens: np.ndarray, prompt_mask: np.ndarray) -> dict[str, np.ndarray]:
+        ages = self.bank.ages(batched=True)  # [1, s] frames
+        if self.steps == 0 and self.prompt is not None and self.prompt.anchor is not None:
+            # On its own frame the anchor is read at age 0, as training does (uss_export.training: the anchor is
+            # dated to frame 0); the bank's ages start at 1, and from the next step on they agree.
+            ages[0, -1] = 0.0
         return {
             "images": self.images,
             "prompt_tokens": prompt_tokens[None],
             "prompt_mask": prompt_mask[None],
             "memory": self.bank.storage(batched=True),  # [1, v, s, p, c], zero-copy: the ring as it lies
-            "memory_age": self.bank.ages(batched=True),  # [1, s]
+            "memory_age": ages,
             "memory_valid": self.bank.valid(batched=True),  # [1, s]
             "intrinsics": self.intrinsics[None],
             "poses": self.poses[None],
