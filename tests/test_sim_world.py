@@ -112,3 +112,13 @@ def test_bad_input_is_refused_with_a_clear_message(robot):
     fresh = SimRobot(views=1)
     with pytest.raises(RuntimeError, match="call reset"):
         fresh.frames()
+
+
+@pytest.mark.bench
+def test_bench_sim_and_render_throughput():
+    """Steps per second of simulation + 3 views + segmentation at 128 px (reported, not asserted)."""
+    from uss_sim.bench import measure
+
+    rate = measure(3, 128, 200)
+    print(f"sim + 3 views + segmentation at 128 px: {rate:.1f} steps/s")
+    assert rate > 0

@@ -31,7 +31,7 @@ def _init_worker(args: dict) -> None:
 def _one(seed: int) -> tuple[int, str, int, str]:
     ep = record_episode(_robot, seed, _args["split"], _args["noise"])
     path = write_episode(episode_path(_args["out"], _args["split"], seed), ep)
-    return seed, path.name, int(ep["frames"].shape[0]), ep["meta"]["outcome"]["outcome"]
+    return seed, path.name, int(ep["frames"].shape[0]), json.loads(str(ep["meta"]))["outcome"]["outcome"]
 
 
 def main(argv: list[str] | None = None) -> int:
