@@ -166,9 +166,7 @@ class MemoryBank:
     session at a time (read, run, then push), as a session naturally does.
     """
 
-    def __init__(
-        self, views: int, length: int, tokens: int, channels: int, dtype: _DType | None = None
-    ) -> None:
+    def __init__(self, views: int, length: int, tokens: int, channels: int, dtype: _DType | None = None) -> None:
         """views, tokens, channels: >= 1; length: ring slots per view, >= 0; dtype: "float32" (default) or
         "float16" storage. The storage starts zeroed. Raises ValueError for sizes out of range or a
         storage that cannot be allocated."""
