@@ -1,4 +1,6 @@
-"""Shared pytest setup: benchmark tests run only when asked for with `-m bench`."""
+"""Shared pytest setup: benchmark tests run only when asked for with `-m bench`; torch runs on one thread."""
+
+import sys
 
 import pytest
 
@@ -11,3 +13,18 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if "bench" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def one_torch_thread():
+    """Small tensors on a shared 2-core machine: with 2 intra-op threads and the other core busy, OpenMP's
+    spin-waits made a training step 25x slower (4.5 s against 0.18 s); one thread is the fast setting here.
+    Only applied when a test module imported torch (the server and client suites never do)."""
+    torch = sys.modules.get("torch")
+    if torch is None:
+        yield
+        return
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

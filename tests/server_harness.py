@@ -182,7 +182,6 @@ class Reference:
         self.intrinsics = np.tile(default_intrinsics(cfg), (v, 1))
         self.poses, self.geometry = default_poses(v), False
         self.plan = self.command = self.timestamp = None
-        self.first = True
 
     def _images(self, frames: list) -> tuple[np.ndarray, list[tuple[int, int]]]:
         decoded = [core.decode_jpeg(f) if isinstance(f, bytes) else f for f in frames]
@@ -196,9 +195,7 @@ class Reference:
         return images[None], [f.shape[:2] for f in decoded]  # [1, v, 3, h, w]
 
     def _run_step(self, images: np.ndarray, tokens, mask, valid=None) -> dict[str, np.ndarray]:
-        ages = np.array(self.bank.ages())[None]
-        if self.first and self.anchor is not None:
-            ages[0, -1] = 0.0  # a mask anchor is read at age 0 on the frame it was made from
+        ages = np.array(self.bank.ages())[None]  # the anchor slot's age is not read by the graph
         feeds = {
             "images": images,
             "prompt_tokens": tokens[None],
@@ -279,7 +276,6 @@ class Reference:
             scale = np.array([[hw / w, hw / h, hw / w, hw / h] for h, w in sizes], np.float32)
             self.intrinsics, self.poses, self.geometry = np.asarray(intrinsics, np.float32) * scale, poses, True
         self.plan = self.command = self.timestamp = None
-        self.first = True
         return self._step(images, timestamp)
 
     def step(self, frames: list, timestamp: float) -> dict:
@@ -290,15 +286,12 @@ class Reference:
         if self.anchor is not None:
             self.bank.set_anchor(self.anchor)
         self.plan = self.command = self.timestamp = None
-        self.first = True
 
     def _step(self, images: np.ndarray, timestamp: float) -> dict:
         out = self._run_step(images, self.tokens, self.mask)
         waypoints = out["waypoints"][0]
         presence = 1 / (1 + np.exp(-out["presence_logits"][0].astype(np.float64)))
         self.bank.push(out["frame_tokens"][0])
-        if self.first and self.anchor is not None:
-            self.bank.set_anchor(self.anchor)
         dt = None if self.timestamp is None else timestamp - self.timestamp
         fallback = bool(np.all(presence < 0.5))
         plan = waypoints.astype(np.float64)
@@ -320,7 +313,7 @@ class Reference:
             )
         else:
             command = np.zeros(3)
-        self.plan, self.command, self.timestamp, self.first = plan, command, timestamp, False
+        self.plan, self.command, self.timestamp = plan, command, timestamp
         return {
             "waypoints": waypoints,
             "presence": presence.astype(np.float32),

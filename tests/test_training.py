@@ -39,15 +39,6 @@ SMALL = mc.get_config("tiny").replace(
 WINDOW = 3
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """Small tensors on a shared 2-core machine: with 2 intra-op threads and the other core busy, OpenMP's
-    spin-waits made a training step 25x slower (4.5 s against 0.18 s); one thread is the fast setting here."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
 
 def build(cfg: mc.USSConfig = SMALL) -> USS:
     torch.manual_seed(0)

@@ -290,7 +290,8 @@ def _rotation_to_quaternion(r: np.ndarray) -> list[float]:
 def example_step_inputs(cfg: USSConfig, batch: int = 1, seed: int = 0, filled: int = 3) -> dict[str, np.ndarray]:
     """Inputs of the step graph with `filled` memory slots written and a 3-token prompt."""
     rng = np.random.default_rng(seed)
-    b, v, s, p, c, l, hw = batch, cfg.views, cfg.memory_slots, cfg.num_tokens, cfg.dim, cfg.prompt_length, cfg.image_size
+    b, v, s, p, c = batch, cfg.views, cfg.memory_slots, cfg.num_tokens, cfg.dim
+    l, hw = cfg.prompt_length, cfg.image_size
     memory_valid = np.zeros((b, s), dtype=bool)
     memory_valid[:, : min(filled, cfg.memory_length)] = True
     prompt_mask = np.zeros((b, l), dtype=bool)

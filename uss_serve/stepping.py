@@ -218,11 +218,8 @@ class TrackState:
         return [(f.shape[0], f.shape[1]) for f in decoded]
 
     def _feeds(self, prompt_tokens: np.ndarray, prompt_mask: np.ndarray) -> dict[str, np.ndarray]:
+        # The anchor slot's age is never read: the graph gives that slot a learned anchor embedding instead.
         ages = self.bank.ages(batched=True)  # [1, s] frames
-        if self.steps == 0 and self.prompt is not None and self.prompt.anchor is not None:
-            # On its own frame the anchor is read at age 0, as training does (uss_export.training: the anchor is
-            # dated to frame 0); the bank's ages start at 1, and from the next step on they agree.
-            ages[0, -1] = 0.0
         return {
             "images": self.images,
             "prompt_tokens": prompt_tokens[None],
@@ -269,9 +266,6 @@ class TrackState:
         logits = np.asarray(outputs["presence_logits"][0], np.float64)  # [v]
         presence = (1.0 / (1.0 + np.exp(-logits))).astype(np.float32)
         self.bank.push(np.ascontiguousarray(outputs["frame_tokens"][0], dtype=np.float32))  # [v, p, c]
-        if self.steps == 0 and self.prompt.anchor is not None:
-            # Date the anchor to the prompted frame: from the next step on both carry the same age.
-            self.bank.set_anchor(self.prompt.anchor)
 
         dt = None if self.timestamp is None else request.timestamp - self.timestamp
         fallback = bool(np.all(presence < PRESENCE_THRESHOLD))
