@@ -1,0 +1,269 @@
+"""`uss-bench`: frames per second per prompt type (the paper's FPS column) over HTTP and WebSocket.
+
+    uss-bench --server http://127.0.0.1:8000 --prompt all --transport both --streams 1 --seconds 10 \\
+              --jpeg --model uss_serve/models/uss-tiny.onnx --out bench-results
+
+For every (transport, prompt type): K sessions step as fast as their replies come (bench_load.py), after a
+warm-up; then the same model and frames run in-process through ONNX Runtime (bench_baseline.py), so the
+report gives the server's overhead as a ratio. Writes bench.json, bench.md and bench.png to --out, and
+prints the Markdown table. Latency is the client's clock; the phase breakdown is the server's
+`server_timing`. Exit status: 0 measured, 2 bad arguments or no server, 3 every run failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from uss_client import protocol as P
+from uss_client.bench_baseline import Baseline, BaselineUnavailable, cpu_count, find_model
+from uss_client.bench_load import bench_prompt, encode_sets, run_http, run_ws, synthetic_frames
+from uss_client.bench_report import goals, machine, markdown, ratios, summarise_baseline, summarise_run, write_outputs
+from uss_client.connection import stream_url
+from uss_client.http_client import HttpSessionClient, http_base
+from uss_client.jpeg import JpegEncoder, JpegUnavailable
+
+TOKEN_ENV = "USS_SERVE_TOKEN"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="uss-bench",
+        description="Measure uss-serve: FPS per prompt type over HTTP and WebSocket for K concurrent robot "
+        "sessions, client-side latency percentiles, the server's phase breakdown, dropped frames, and the "
+        "same model in-process as the baseline.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--server", required=True, help="http://HOST:PORT (or ws://) of a running uss-serve")
+    p.add_argument("--token", default=os.environ.get(TOKEN_ENV), help=f"bearer token (default: ${TOKEN_ENV})")
+    p.add_argument("--prompt", default="all", choices=(*P.PROMPT_TYPES, "all"), help="prompt type(s) to measure")
+    p.add_argument("--transport", default="both", choices=("http", "ws", "both"))
+    p.add_argument("--streams", type=int, default=1, help="concurrent robot sessions (K)")
+    p.add_argument("--seconds", type=float, default=10.0, help="measured seconds per (transport, prompt) run")
+    p.add_argument("--warmup", type=float, default=2.0, help="seconds stepped before each window opens")
+    p.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="repeat every run this many times, interleaved, and pool them (steadier on a shared machine)",
+    )
+    p.add_argument("--views", type=int, default=None, help="views per step (default: the server model's)")
+    p.add_argument("--size", default="640x480", help="frame size WxH, pixels (D455 colour default)")
+    p.add_argument("--jpeg", action="store_true", help="send JPEG frames (default: raw uint8 RGB)")
+    p.add_argument("--jpeg-quality", type=int, default=85, help="with --jpeg")
+    p.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        help="the server's model file, for the in-process baseline (default: the embedded model "
+        "when uss_serve is installed here)",
+    )
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="ONNX Runtime threads of the baseline (default: the usable cores, as uss-serve's default)",
+    )
+    p.add_argument("--no-baseline", action="store_true", help="skip the in-process baseline")
+    p.add_argument("--out", type=Path, default=Path("bench-results"), help="folder for bench.json/.md/.png")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--size must be WxH in pixels, e.g. 640x480, got {text!r}") from None
+    if not (1 <= w <= 4096 and 1 <= h <= 4096):
+        raise ValueError(f"--size sides must be in 1..4096 pixels, got {text!r}")
+    return w, h
+
+
+class Progress:
+    """A time-based progress bar over the planned seconds (tqdm when installed, else one line per phase)."""
+
+    def __init__(self, total_s: float, quiet: bool) -> None:
+        self.quiet = quiet
+        self.bar = None
+        if not quiet:
+            try:
+                from tqdm import tqdm
+
+                self.bar = tqdm(
+                    total=round(total_s, 1),
+                    unit="s",
+                    desc="uss-bench",
+                    file=sys.stderr,
+                    bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s {postfix}",
+                )
+            except ImportError:
+                pass
+
+    def phase(self, name: str, seconds: float):
+        return _Phase(self, name, seconds)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+class _Phase:
+    def __init__(self, progress: Progress, name: str, seconds: float) -> None:
+        self.progress, self.name, self.seconds = progress, name, seconds
+        self._stop = threading.Event()
+
+    def __enter__(self) -> _Phase:
+        bar = self.progress.bar
+        if bar is None:
+            if not self.progress.quiet:
+                print(f"uss-bench: {self.name} ({self.seconds:g} s)", file=sys.stderr, flush=True)
+            return self
+        bar.set_postfix_str(self.name)
+        self._start, self._base = time.monotonic(), bar.n
+
+        def tick() -> None:
+            while not self._stop.wait(0.25):
+                done = min(time.monotonic() - self._start, self.seconds)
+                bar.n = round(self._base + done, 1)
+                bar.refresh()
+
+        self._thread = threading.Thread(target=tick, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        bar = self.progress.bar
+        if bar is not None:
+            self._stop.set()
+            self._thread.join()
+            bar.n = round(self._base + self.seconds, 1)
+            bar.refresh()
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    size = parse_size(args.size)
+    for name in ("streams", "rounds"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if not args.seconds > 0 or args.warmup < 0:
+        raise ValueError(f"--seconds must be > 0 and --warmup >= 0, got {args.seconds} and {args.warmup}")
+    http_base(args.server)  # checks the URL
+    base = args.server.replace("ws://", "http://").replace("wss://", "https://").split(P.WS_PATH)[0]
+    ws_url = stream_url(base)
+    metadata = HttpSessionClient(base, args.token, timeout=10).metadata()
+    views = args.views or metadata["views"]
+    if views != metadata["views"]:
+        raise ValueError(f"--views {views}: the server's model takes {metadata['views']} views per step")
+    model = {**metadata["model"], "input_size": metadata["input_size"]}
+    prompts = list(P.PROMPT_TYPES) if args.prompt == "all" else [args.prompt]
+    transports = ["http", "ws"] if args.transport == "both" else [args.transport]
+    jpeg = JpegEncoder(args.jpeg_quality) if args.jpeg else None
+    decoded = synthetic_frames(views, size)
+    frames = encode_sets(decoded, jpeg)
+
+    started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    host = machine()
+    print(
+        f"uss-bench: machine {host.get('cpu')}, {host.get('cores_usable', host.get('cores'))} usable cores, "
+        f"load {host.get('load_average')}; model {model['file']} (config {model['config']}"
+        f"{', UNTRAINED' if model.get('untrained') else ''}), {views} views at {metadata['input_size']} px; "
+        f"server {base}",
+        file=sys.stderr,
+        flush=True,
+    )
+
+    baseline_obj, reason = None, None
+    if args.no_baseline:
+        reason = "--no-baseline"
+    else:
+        try:
+            path = find_model(args.model, metadata["model"])
+            baseline_obj = Baseline(path, args.threads or cpu_count(), metadata["model"])
+        except BaselineUnavailable as exc:
+            reason = str(exc)
+    per_run = args.warmup + args.seconds
+    phases = len(prompts) * (len(transports) + (baseline_obj is not None)) * args.rounds
+    progress = Progress(per_run * phases, args.quiet)
+    # Interleaved: each prompt's transports and its baseline run back to back, round after round, so that the
+    # load of a shared machine drifts into all of them alike rather than into whichever ran last.
+    streams: dict[tuple[str, str], list] = {(t, k): [] for t in transports for k in prompts}
+    base_results: dict[str, list] = {k: [] for k in prompts}
+    try:
+        for r in range(args.rounds):
+            for kind in prompts:
+                prompt = bench_prompt(kind, size)
+                for transport in transports:
+                    name = f"{transport} {kind}" + (f" (round {r + 1}/{args.rounds})" if args.rounds > 1 else "")
+                    with progress.phase(name, per_run):
+                        load = run_ws if transport == "ws" else run_http
+                        url = ws_url if transport == "ws" else base
+                        streams[transport, kind] += load(
+                            url, args.token, prompt, frames, args.streams, args.warmup, args.seconds
+                        )
+                if baseline_obj is not None:
+                    with progress.phase(f"in-process {kind}", per_run):
+                        base_results[kind].append(baseline_obj.run(kind, frames, args.seconds, args.warmup, decoded))
+    finally:
+        progress.close()
+    seconds = args.seconds * args.rounds
+    runs = [summarise_run(t, k, streams[t, k], seconds, args.streams) for t in transports for k in prompts]
+    baseline: dict[str, Any] = {"available": False, "reason": reason}
+    if baseline_obj is not None:
+        baseline = {
+            "available": True,
+            **baseline_obj.describe(),
+            "runs": [summarise_baseline(k, base_results[k], seconds) for k in prompts],
+        }
+    return {
+        "created": started,
+        "command": ["uss-bench", *sys.argv[1:]] if args.argv is None else ["uss-bench", *args.argv],
+        "machine": host,
+        "server": base,
+        "model": model,
+        "views": views,
+        "settings": {
+            "streams": args.streams,
+            "seconds": args.seconds,
+            "warmup": args.warmup,
+            "rounds": args.rounds,
+            "size": args.size,
+            "jpeg": args.jpeg,
+            "jpeg_quality": args.jpeg_quality,
+        },
+        "runs": runs,
+        "baseline": baseline,
+        "ratios": ratios(runs, baseline),
+        "goals": goals(runs, baseline),
+        "load_average_after": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    args.argv = argv
+    try:
+        report = run(args)
+    except (ValueError, JpegUnavailable) as exc:
+        print(f"uss-bench: error: {exc}", file=sys.stderr)
+        return 2
+    except (OSError, P.ProtocolError) as exc:
+        print(f"uss-bench: error: cannot reach the server at {args.server}: {exc}", file=sys.stderr)
+        return 2
+    written = write_outputs(report, args.out)
+    print(markdown(report))
+    print(
+        f"uss-bench: wrote {', '.join(written.values())}" + (f"; plot {report['plot']}" if "plot" in report else ""),
+        file=sys.stderr,
+    )
+    return 0 if any(r["steps"] for r in report["runs"]) else 3
+
+
+if __name__ == "__main__":
+    sys.exit(main())
