@@ -114,6 +114,17 @@ def test_image_folder_source_runs_with_intrinsics_and_poses(server, views, tmp_p
     assert len(results(read_log(log))) == STEPS + 1
 
 
+def test_simulator_as_source_and_controller(server, views, tmp_path):
+    pytest.importorskip("uss_sim")
+    log = tmp_path / "log.jsonl"
+    source = ["--source", "sim", "--controller", "sim", "--sim-prompt", "mask", "--sim-size", "96"]
+    assert robot(server, views, source, [], log) == 0
+    records = read_log(log)
+    assert "(mask prompt" in next(r["message"] for r in records if r["kind"] == "event" and r["event"] == "session")
+    # one 0.1 s control step of simulated time per frame, whatever the wall clock did
+    np.testing.assert_allclose([r["timestamp"] for r in results(records)], np.arange(STEPS + 1) * 0.1, atol=1e-9)
+
+
 def test_jpeg_and_raw_frames_give_the_same_waypoints(server, views, video, tmp_path):
     runs = {}
     for name, flag in (("raw", ["--raw"]), ("jpeg", ["--jpeg-quality", "95"])):

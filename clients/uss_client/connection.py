@@ -151,19 +151,17 @@ class SessionClient:
         )
         try:
             first = codec.unpackb(await asyncio.wait_for(ws.recv(), self.connect_timeout))
+            P.raise_if_error(first)  # e.g. unauthorized: the server closes right after
+            if first.get(P.F_TYPE) != P.METADATA:
+                raise ProtocolError("bad_message", f"expected the server's metadata first, got {first.get(P.F_TYPE)!r}")
+            if first.get("protocol_version") != P.PROTOCOL_VERSION:
+                raise ProtocolError(
+                    "bad_message",
+                    f"server speaks protocol {first.get('protocol_version')!r}, this client {P.PROTOCOL_VERSION}",
+                )
         except BaseException:
             await ws.close()
             raise
-        P.raise_if_error(first)  # e.g. unauthorized: the server closes right after
-        if first.get(P.F_TYPE) != P.METADATA:
-            await ws.close()
-            raise ProtocolError("bad_message", f"expected the server's metadata first, got {first.get(P.F_TYPE)!r}")
-        if first.get("protocol_version") != P.PROTOCOL_VERSION:
-            await ws.close()
-            raise ProtocolError(
-                "bad_message",
-                f"server speaks protocol {first.get('protocol_version')!r}, this client {P.PROTOCOL_VERSION}",
-            )
         self._ws = ws
         self.metadata = first
         self._reader = asyncio.create_task(self._read(ws))
@@ -181,6 +179,8 @@ class SessionClient:
         says so ("recovered"), so the caller goes on with a fresh frame. An error reply that recovering
         cannot fix (a bad frame, a server failure) comes back as "error". Raises OutageTooLong, and
         ProtocolError when a session cannot be resumed or re-created."""
+        if self.opening is None:
+            raise RuntimeError("SessionClient.step needs an open session: call open() first")
         if self._ws is None:
             why = self._lost or "not connected"
             await self._recover(why)
@@ -233,9 +233,13 @@ class SessionClient:
         msg[P.F_ID] = request_id
         future = asyncio.get_running_loop().create_future()
         self._waiting[request_id] = future
+
+        async def exchange() -> dict[str, Any]:
+            await ws.send(codec.packb(msg))  # on a slow link this waits for the socket buffer: inside the timeout
+            return await future
+
         try:
-            await ws.send(codec.packb(msg))
-            return await asyncio.wait_for(future, timeout or self.reply_timeout)
+            return await asyncio.wait_for(exchange(), timeout or self.reply_timeout)
         except (asyncio.TimeoutError, LinkLost):
             raise
         except Exception as exc:  # websockets raises ConnectionClosed and OSError subclasses on send

@@ -63,9 +63,12 @@ async def drive(
         shot = source.read()
         return shot, encoder.encode(shot.frames)
 
+    async def read() -> tuple[Capture, list]:
+        return capture() if source.same_thread else await loop.run_in_executor(None, capture)
+
     metadata = client.metadata or await client.connect()
     check_views(metadata, source)
-    first, wire = await loop.run_in_executor(None, capture)
+    first, wire = await read()
     check_prompt(prompt, [f.shape[:2] for f in first.frames])
     opening = Opening(prompt, wire, first.timestamp, source.intrinsics, source.poses)
     sent = time.perf_counter()
@@ -105,7 +108,7 @@ async def drive(
         else:
             next_at = time.monotonic()  # behind schedule: no burst of catch-up steps
         try:
-            shot, wire = await loop.run_in_executor(None, capture)
+            shot, wire = await read()
         except EndOfStream as end:
             runlog.event("end", str(end))
             break

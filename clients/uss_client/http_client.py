@@ -80,7 +80,7 @@ class HttpSessionClient:
         return response.status, codec.unpackb(data)
 
     def metadata(self) -> dict[str, Any]:
-        status, reply = self.request("GET", P.HTTP_MODEL)
+        _, reply = self.request("GET", P.HTTP_MODEL)
         return P.raise_if_error(reply)
 
     def start(

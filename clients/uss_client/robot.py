@@ -88,6 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--sim-seed", type=int, default=0, help="episode seed")
     sim.add_argument("--sim-split", default="stt", help="EVT-Bench-style split: stt, dt or at")
     sim.add_argument("--sim-size", type=int, default=128, help="rendered view side, pixels")
+    sim.add_argument("--sim-views", type=int, default=3, help="simulated cameras (front, left, right)")
     sim.add_argument("--sim-prompt", choices=P.PROMPT_TYPES, help="take the episode's own prompt of this type")
 
     pr = p.add_argument_group("prompt (exactly one, given on the first frame)")
@@ -238,7 +239,7 @@ def run_robot(args: argparse.Namespace) -> int:
             if args.source == "sim":
                 from uss_client.sim_adapter import SimRig
 
-                rig = SimRig(args.sim_seed, args.sim_split, image_size=args.sim_size)
+                rig = SimRig(args.sim_seed, args.sim_split, views=args.sim_views, image_size=args.sim_size)
             prompt = _prompt(args, rig)
             encoder = FrameEncoder(None if args.raw else JpegEncoder(args.jpeg_quality))
             limits = CommandLimits(args.max_forward, args.max_backward, args.max_lateral, args.max_yaw_rate)

@@ -2,7 +2,7 @@
 robot was told; events (link down, resumed, re-created, watchdog stops); a summary at the end.
 
 Lines go to the console (one per step, or every `every` steps) and, with a path, to a JSON-lines file:
-    {"kind": "step", "t": monotonic s, "seq", "epoch", "session", "outcome", "rtt_ms", "server_timing",
+    {"kind": "step", "t": monotonic s, "seq", "epoch", "timestamp", "session", "outcome", "rtt_ms", "server_timing",
      "waypoints", "presence", "velocity" (the server's), "told" (clamped and executed, or null), "fallback"}
     {"kind": "event", "t", "event", "message"}
     {"kind": "summary", ...}
@@ -86,6 +86,7 @@ class RunLog:
             "t": time.monotonic(),
             "seq": seq,
             "epoch": reply.get("epoch"),
+            "timestamp": reply.get("timestamp"),  # of the frames, source clock (simulated seconds in sim)
             "session": session,
             "outcome": outcome,
             "rtt_ms": None if rtt_ms is None else round(rtt_ms, 3),

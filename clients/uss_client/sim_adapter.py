@@ -51,6 +51,7 @@ class SimRig:
 
 class SimSource(FrameSource):
     name = "sim"
+    same_thread = True  # MuJoCo's EGL context belongs to the thread that created the renderer
 
     def __init__(self, rig: SimRig) -> None:
         super().__init__(rig.robot.views)

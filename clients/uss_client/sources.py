@@ -42,6 +42,9 @@ class FrameSource:
     """Base class: `views`, optional geometry, `read()` and `close()`; usable as a context manager."""
 
     name = "source"
+    # True when reads must stay on the thread that opened the source (an OpenGL context is bound to it);
+    # otherwise the client reads in a worker thread so that a slow camera never blocks the network loop.
+    same_thread = False
 
     def __init__(self, views: int) -> None:
         self.views = views
