@@ -1,0 +1,187 @@
+"""The DAgger round (paper appendix B): roll the trained policy out in the simulator, relabel every visited
+state with the teacher, and write the episodes in `uss-sim-data`'s format for retraining.
+
+    uss-serve --model runs/main/uss.onnx --port 8011 &
+    uss-dagger --server ws://127.0.0.1:8011 --out runs/dagger --split dt --episodes 40 --seed 500000
+    uss-train --init runs/main/uss.pt --data runs/data --data runs/dagger --out runs/dagger/uss.pt --steps 600
+
+The policy drives (through a running uss-serve, so the states are exactly those the shipped model reaches,
+fallback and velocity limits included); with --beta a step executes the teacher's command instead with that
+probability (classic DAgger mixing; the paper's round is beta = 0). Labels are always the teacher's plan for
+the state the robot is in. Episode i uses prompt type prompts[i % len(prompts)], recorded in its meta.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+FORMAT_VERSION = 1  # uss_sim.dataset.FORMAT_VERSION (checked against it at run time)
+
+
+def rollout_episode(robot, policy, seed: int, split: str, prompt: str, beta: float = 0.0, teacher=None) -> dict:
+    """One episode driven by `policy` (a uss_sim policy) and labelled by the teacher, as uss-sim-data arrays.
+
+    robot: uss_sim.SimRobot; returns the keys of uss_sim.dataset.record_episode, with meta["dagger"] saying
+    which policy drove, with which prompt, and how many steps the teacher drove instead (beta mixing).
+    """
+    from uss_sim.control import waypoints_to_velocity
+    from uss_sim.dataset import FORMAT_VERSION as SIM_FORMAT
+    from uss_sim.teacher import Teacher
+
+    if SIM_FORMAT != FORMAT_VERSION:
+        raise RuntimeError(f"uss_sim writes dataset format {SIM_FORMAT}; this DAgger writer knows {FORMAT_VERSION}")
+    if not 0.0 <= beta <= 1.0:
+        raise ValueError(f"beta: expected a probability in [0, 1], got {beta!r}")
+    teacher = teacher or Teacher(limits=robot.limits)
+    rng = np.random.default_rng([int(seed), 0xDA66])
+    robot.reset(seed, split)
+    policy.start(robot, prompt)
+    keys = ("frames", "waypoints", "visibility", "commands", "teacher_commands", "robot_pose", "target_pose",
+            "target_pixels")  # fmt: skip
+    rows: dict[str, list] = {k: [] for k in keys}
+    teacher_steps = 0
+    try:
+        while not robot.done:
+            plan = teacher.plan(robot.world)  # the label for the state the policy brought the robot to
+            tcmd = np.array(waypoints_to_velocity(plan.waypoints, teacher.waypoint_dt))
+            rows["frames"].append(robot.frames().copy())
+            rows["waypoints"].append(plan.waypoints)
+            rows["visibility"].append(plan.visibility)
+            rows["robot_pose"].append(robot.world.robot_pose.copy())
+            rows["target_pose"].append(robot.world.target_pose())
+            rows["target_pixels"].append(robot.target_pixels)
+            rows["teacher_commands"].append(tcmd)
+            action = policy.act(robot)  # every step, so a server session's memory sees every frame
+            if beta > 0 and rng.random() < beta:
+                robot.apply(*tcmd)
+                teacher_steps += 1
+            else:
+                robot.apply(*action.command)
+            rows["commands"].append(robot.last_command.copy())  # after the base's clamping
+    finally:
+        policy.close()
+    result = robot.result()
+    p, spec = robot.prompts, robot.spec
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "seed": int(seed),
+        "split": split,
+        "scene": {"seed": spec.scene.seed, "kind": spec.scene.kind, "width_m": spec.scene.width,
+                  "depth_m": spec.scene.depth},  # fmt: skip
+        "instruction": spec.instruction,
+        "people": [asdict(q.appearance) for q in spec.people],
+        "twin": spec.twin,
+        "outcome": asdict(result),
+        "views": robot.views,
+        "image_size": robot.rig.image_size,
+        "hfov_rad": robot.rig.hfov,
+        "control_dt_s": 0.1,
+        "waypoint_dt_s": teacher.waypoint_dt,
+        "num_waypoints": int(np.asarray(rows["waypoints"][0]).shape[0]),
+        "noise": 0.0,
+        "max_steps": robot.max_steps,
+        "dagger": {"policy": policy.name, "prompt": prompt, "beta": beta, "teacher_steps": teacher_steps},
+    }
+    return {
+        "frames": np.stack(rows["frames"]).astype(np.uint8),  # [t, v, h, w, 3]
+        "waypoints": np.stack(rows["waypoints"]).astype(np.float32),  # [t, m, 2] teacher, robot frame at t
+        "visibility": np.stack(rows["visibility"]).astype(bool),  # [t, v]
+        "commands": np.stack(rows["commands"]).astype(np.float32),  # [t, 3] executed
+        "teacher_commands": np.stack(rows["teacher_commands"]).astype(np.float32),  # [t, 3]
+        "robot_pose": np.stack(rows["robot_pose"]).astype(np.float32),  # [t, 3] world (x, y, yaw)
+        "target_pose": np.stack(rows["target_pose"]).astype(np.float32),
+        "target_pixels": np.asarray(rows["target_pixels"], dtype=np.int32),
+        "intrinsics": robot.intrinsics.astype(np.float32),
+        "poses": robot.poses.astype(np.float32),
+        "prompt_view": np.int64(p.view),
+        "prompt_text": np.str_(p.text),
+        "prompt_box": p.box.astype(np.float32),
+        "prompt_point": p.point.astype(np.float32),
+        "prompt_mask": p.mask.astype(bool),
+        "meta": np.str_(json.dumps(meta)),
+    }
+
+
+def collect(robot, policy, out: Path, split: str, seeds: list[int], prompts: tuple[str, ...], beta: float = 0.0,
+            progress: bool = True) -> Path:  # fmt: skip
+    """Roll out `seeds`, write one .npz each and the split's index (uss-sim-data's layout); returns the index."""
+    from tqdm import tqdm
+    from uss_sim.dataset import episode_path, write_episode
+
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    outcomes: dict[str, int] = {}
+    bar = tqdm(list(enumerate(seeds)), desc=f"uss-dagger {split}", unit="ep", disable=not progress)
+    for i, seed in bar:
+        prompt = prompts[i % len(prompts)]
+        ep = rollout_episode(robot, policy, seed, split, prompt, beta)
+        path = write_episode(episode_path(out, split, seed), ep)
+        outcome = json.loads(str(ep["meta"]))["outcome"]["outcome"]
+        outcomes[outcome] = outcomes.get(outcome, 0) + 1
+        rows.append({"seed": seed, "file": path.name, "steps": int(ep["frames"].shape[0]), "outcome": outcome,
+                     "prompt": prompt})  # fmt: skip
+        bar.set_postfix(outcomes)
+    index = {"format_version": FORMAT_VERSION, "split": split, "views": robot.views,
+             "image_size": robot.rig.image_size, "max_steps": robot.max_steps, "noise": 0.0, "out": str(out),
+             "dagger": {"policy": policy.name, "prompts": list(prompts), "beta": beta, "outcomes": outcomes},
+             "episodes": rows}  # fmt: skip
+    index_path = out / f"index_{split}.json"
+    index_path.write_text(json.dumps(index, indent=1))
+    return index_path
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="uss-dagger", description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)  # fmt: skip
+    p.add_argument("--server", default=None, help="uss-serve WebSocket address of the policy to roll out")
+    p.add_argument("--policy", choices=("server", "teacher", "still"), default="server",
+                   help="who drives (teacher/still: for checks without a server)")
+    p.add_argument("--out", type=Path, required=True, help="output folder (a uss-sim-data style dataset)")
+    p.add_argument("--split", choices=("stt", "dt", "at"), default="dt")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--seed", type=int, default=500000, help="episode i uses seed SEED + i (keep off train/eval)")
+    p.add_argument("--prompts", default="text,point,box,mask", help="prompt types, cycled one per episode")
+    p.add_argument("--beta", type=float, default=0.0, help="probability a step executes the teacher's command")
+    p.add_argument("--image-size", type=int, default=128, help="render size (the model's input), pixels")
+    p.add_argument("--max-steps", type=int, default=300, help="episode cap, 0.1 s steps")
+    p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for a server reply")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    if args.episodes < 1 or args.seed < 0:
+        p.error(f"--episodes must be >= 1 and --seed >= 0, got {args.episodes} and {args.seed}")
+    if not 0.0 <= args.beta <= 1.0:
+        p.error(f"--beta: expected a probability in [0, 1], got {args.beta}")
+    prompts = tuple(x.strip() for x in args.prompts.split(",") if x.strip())
+    bad = [x for x in prompts if x not in ("text", "point", "box", "mask")]
+    if not prompts or bad:
+        p.error(f"--prompts: expected a comma list of text, point, box, mask; got {args.prompts!r}")
+    if args.policy == "server" and not args.server:
+        p.error("--policy server needs --server ws://HOST:PORT")
+
+    from uss_sim.policies import make_policy
+    from uss_sim.sim_robot import SimRobot
+
+    policy = make_policy(args.policy, url=args.server, timeout=args.timeout) if args.policy == "server" else (
+        make_policy(args.policy))  # fmt: skip
+    robot = SimRobot(views=3, image_size=args.image_size, max_steps=args.max_steps)
+    try:
+        index = collect(robot, policy, args.out, args.split, list(range(args.seed, args.seed + args.episodes)),
+                        prompts, args.beta, progress=not args.no_progress)  # fmt: skip
+    except (OSError, TimeoutError) as exc:
+        print(f"uss-dagger: error: cannot reach the server at {args.server}: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        robot.close()
+    summary = json.loads(index.read_text())["dagger"]["outcomes"]
+    print(f"uss-dagger: wrote {args.episodes} episodes to {args.out} (outcomes {summary}); index {index.name}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

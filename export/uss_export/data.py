@@ -1,0 +1,244 @@
+"""Simulator episodes (`uss-sim-data` .npz files, format in sim/README.md) as training windows for `window_loss`.
+
+Dims legend: t frames of a window, v views, m waypoints, h/w model input pixels.
+
+A window is what the server's session has seen at some step j of an episode, cut to what the loss needs:
+    frames = [0] + [max(1, j - L) .. j - 1]  context (no grad: they only fill the memory bank)
+           + [j .. j + n - 1]                 loss steps
+with L = memory_length. The prompt is always drawn on frame 0, as at run time (the session's prompt is fixed
+from its first frame). When j - L > 1, frame 0 is pushed first and then overwritten by the L frames that
+follow it in the ring, so the bank at loss step j holds exactly frames j-L .. j-1 with ages L .. 1 — the
+memory the server would hold at step j. (The mask anchor's slot carries a learned code, not its age, so the
+jump from frame 0 to j - L changes nothing the model reads.)
+
+Which window a training step gets is a pure function of (seed, step): a resumed run draws the same windows.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from uss_serve.model_config import PROMPT_TYPES, USSConfig
+from uss_serve.tokenizer import ClipTokenizer
+
+from .training import WindowBatch
+
+FORMAT_VERSION = 1  # uss_sim.dataset.FORMAT_VERSION; read here without importing the simulator (MuJoCo)
+_EPISODE_KEYS = ("frames", "waypoints", "visibility", "intrinsics", "poses", "prompt_view", "prompt_text",
+                 "prompt_box", "prompt_point", "prompt_mask", "meta")  # fmt: skip
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """One episode file as listed by its split's index."""
+
+    path: Path
+    split: str
+    seed: int
+    steps: int  # observation steps t of the episode
+    outcome: str
+
+
+def read_index(root: str | os.PathLike, splits: tuple[str, ...] | None = None) -> list[EpisodeRecord]:
+    """Episodes listed by the `index_<split>.json` files of `root` (all splits found, or only `splits`)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"data: {root} is not a folder (expected the --out folder of uss-sim-data)")
+    indexes = sorted(root.glob("index_*.json"))
+    if not indexes:
+        raise FileNotFoundError(f"data: no index_<split>.json in {root} (write the episodes with uss-sim-data)")
+    records = []
+    for index_path in indexes:
+        index = json.loads(index_path.read_text())
+        if index.get("format_version") != FORMAT_VERSION:
+            raise ValueError(f"{index_path}: format_version {index.get('format_version')!r}, expected {FORMAT_VERSION}")
+        split = index["split"]
+        if splits is not None and split not in splits:
+            continue
+        for row in index["episodes"]:
+            records.append(EpisodeRecord(root / row["file"], split, int(row["seed"]), int(row["steps"]),
+                                         str(row["outcome"])))  # fmt: skip
+    if splits is not None:
+        missing = set(splits) - {r.split for r in records}
+        if missing:
+            found = sorted({r.split for r in records})
+            raise ValueError(f"splits: {sorted(missing)} not found in {root} (found {found})")
+    return records
+
+
+class EpisodeStore:
+    """Random access to the episodes of one or more dataset folders.
+
+    Frames are decompressed once per episode into an uncompressed .npy under `cache_dir` and memory-mapped
+    from then on: a training step reads ~20 of an episode's ~250 frames, and inflating the whole compressed
+    array for each window would cost about as much as the step itself. Everything else of an episode is small
+    and kept in RAM.
+    """
+
+    def __init__(self, roots: list[str | os.PathLike], cache_dir: str | os.PathLike,
+                 splits: tuple[str, ...] | None = None):  # fmt: skip
+        if not roots:
+            raise ValueError("roots: expected at least one dataset folder, got none")
+        self.records: list[EpisodeRecord] = []
+        for root in roots:
+            self.records.extend(read_index(root, splits))
+        self.cache_dir = Path(cache_dir)
+        self._small: dict[int, dict] = {}
+        self._frames: dict[int, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def episode(self, i: int) -> dict:
+        """Arrays of episode i; "frames" is a read-only memmap [t, v, h, w, 3] uint8."""
+        if i not in self._small:
+            record = self.records[i]
+            with np.load(record.path, allow_pickle=False) as data:
+                missing = [k for k in _EPISODE_KEYS if k not in data.files]
+                if missing:
+                    raise ValueError(f"{record.path}: missing {missing} (not a uss-sim-data episode)")
+                small = {k: data[k] for k in _EPISODE_KEYS if k != "frames"}
+                stamp = f"{record.path.parent.name}_{record.split}_{record.seed:06d}_{record.path.stat().st_mtime_ns}"
+                cache = self.cache_dir / f"{stamp}.npy"  # folder and mtime: a rewritten file gets a new cache
+                if not cache.is_file():
+                    cache.parent.mkdir(parents=True, exist_ok=True)
+                    tmp = cache.with_suffix(".tmp.npy")
+                    np.save(tmp, data["frames"])
+                    os.replace(tmp, cache)  # atomic: a killed run never leaves a short cache file
+            small["meta"] = json.loads(str(small["meta"]))
+            small["prompt_text"] = str(small["prompt_text"])
+            if small["meta"].get("format_version") != FORMAT_VERSION:
+                raise ValueError(f"{record.path}: format_version {small['meta'].get('format_version')!r}, "
+                                 f"expected {FORMAT_VERSION}")  # fmt: skip
+            self._small[i] = small
+            self._frames[i] = np.load(cache, mmap_mode="r")
+        return {**self._small[i], "frames": self._frames[i]}
+
+    def summary(self) -> dict:
+        """What the store holds, for the checkpoint's meta: episodes and frames per split, seeds per split."""
+        splits: dict[str, dict] = {}
+        for r in self.records:
+            s = splits.setdefault(r.split, {"episodes": 0, "frames": 0, "seeds": [r.seed, r.seed]})
+            s["episodes"] += 1
+            s["frames"] += r.steps
+            s["seeds"] = [min(s["seeds"][0], r.seed), max(s["seeds"][1], r.seed)]
+        return {"episodes": len(self.records), "frames": sum(r.steps for r in self.records), "splits": splits}
+
+
+def window_frames(j: int, loss_steps: int, memory_length: int) -> tuple[list[int], int]:
+    """Frame indices of the window ending in loss steps j .. j+n-1, and its number of context frames."""
+    if j < 0 or loss_steps < 1 or memory_length < 0:
+        raise ValueError(f"window_frames: expected j >= 0, loss_steps >= 1, memory_length >= 0; "
+                         f"got {j}, {loss_steps}, {memory_length}")  # fmt: skip
+    frames = [0, *range(max(1, j - memory_length), j + loss_steps)]  # frame 0 always: the prompt's frame
+    return frames, len(frames) - loss_steps
+
+
+class WindowSampler:
+    """Draws training windows (`WindowBatch`) from an `EpisodeStore`, one prompt type per batch."""
+
+    def __init__(self, store: EpisodeStore, cfg: USSConfig, loss_steps: int = 4, batch_size: int = 1,
+                 tokenizer: ClipTokenizer | None = None):  # fmt: skip
+        if loss_steps < 1:
+            raise ValueError(f"loss_steps: expected >= 1, got {loss_steps}")
+        if batch_size < 1:
+            raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
+        self.store, self.cfg, self.loss_steps, self.batch_size = store, cfg, loss_steps, batch_size
+        self.tokenizer = tokenizer or ClipTokenizer(context_length=cfg.text.context_length)
+        # Window end points: every j with j + n <= t, so each frame of an episode can be a loss step.
+        starts = [max(0, r.steps - loss_steps + 1) for r in store.records]
+        if sum(starts) == 0:
+            raise ValueError(f"data: no episode has {loss_steps} frames (loss_steps); episodes hold "
+                             f"{[r.steps for r in store.records]} frames")  # fmt: skip
+        self._cumulative = np.cumsum(starts)  # [episodes]
+
+    @property
+    def windows(self) -> int:
+        """Distinct windows (one per loss-step start); windows * loss_steps ~ frames of the data."""
+        return int(self._cumulative[-1])
+
+    def sample(self, seed: int, step: int, prompt_type: str) -> WindowBatch:
+        """The batch of training step `step` (same seed and step -> same windows)."""
+        if prompt_type not in PROMPT_TYPES:
+            raise ValueError(f"prompt_type: expected one of {PROMPT_TYPES}, got {prompt_type!r}")
+        rng = np.random.default_rng([seed, step, 0x57E9])
+        picks = rng.integers(0, self.windows, size=self.batch_size)
+        items = []
+        for flat in picks:
+            i = int(np.searchsorted(self._cumulative, flat, side="right"))
+            j = int(flat - (self._cumulative[i - 1] if i else 0))
+            items.append(self.window(i, j, prompt_type))
+        return collate(items, prompt_type)
+
+    def window(self, episode: int, j: int, prompt_type: str) -> dict[str, torch.Tensor]:
+        """One window of `episode` with loss steps j .. j+n-1, as unbatched tensors."""
+        cfg = self.cfg
+        ep = self.store.episode(episode)
+        path = self.store.records[episode].path
+        frames_idx, context = window_frames(j, self.loss_steps, cfg.memory_length)
+        t_all, v, fh, fw, _ = ep["frames"].shape
+        if frames_idx[-1] >= t_all:
+            raise ValueError(f"window: loss steps {j}..{j + self.loss_steps - 1} beyond the {t_all} frames of {path}")
+        if v != cfg.views:
+            raise ValueError(f"{path}: {v} views, the {cfg.name!r} config takes {cfg.views}")
+        hw = cfg.image_size
+        if (fh, fw) != (hw, hw):
+            raise ValueError(f"{path}: frames are {fw}x{fh}, the model input is {hw}x{hw} (render the data with "
+                             f"uss-sim-data --image-size {hw})")  # fmt: skip
+        frames = np.asarray(ep["frames"][frames_idx])  # [t, v, h, w, 3] uint8
+        mean = torch.tensor(cfg.image_mean).view(1, 1, 3, 1, 1)
+        std = torch.tensor(cfg.image_std).view(1, 1, 3, 1, 1)
+        images = (torch.from_numpy(frames).permute(0, 1, 4, 2, 3).float() / 255.0 - mean) / std  # [t, v, 3, h, w]
+        out = {
+            "images": images,
+            "waypoints": torch.from_numpy(ep["waypoints"][frames_idx].astype(np.float32)),  # [t, m, 2] metres
+            "visibility": torch.from_numpy(ep["visibility"][frames_idx].astype(bool)),  # [t, v]
+            "intrinsics": torch.from_numpy(ep["intrinsics"].astype(np.float32)),  # [v, 4] pixels (frame = model)
+            "poses": torch.from_numpy(ep["poses"].astype(np.float32)),  # [v, 7]
+            "prompt_view": torch.tensor(int(ep["prompt_view"]), dtype=torch.int64),
+            "context_frames": context,
+        }
+        if prompt_type == "text":
+            prompt = self.tokenizer.prompt(ep["prompt_text"], cfg.max_text_nouns)
+            out["token_ids"] = torch.from_numpy(np.array(prompt.token_ids, dtype=np.int64))
+            out["noun_index"] = torch.from_numpy(np.array(prompt.noun_index, dtype=np.int64))
+            out["noun_mask"] = torch.from_numpy(np.array(prompt.noun_mask, dtype=bool))
+        elif prompt_type == "box":
+            out["box"] = torch.from_numpy(ep["prompt_box"].astype(np.float32))  # [4] pixels of frame 0
+        elif prompt_type == "point":
+            out["point"] = torch.from_numpy(ep["prompt_point"].astype(np.float32))  # [2]
+        else:
+            out["mask"] = torch.from_numpy(model_mask(ep["prompt_mask"], hw))  # [1, h, w]
+        return out
+
+
+def model_mask(mask: np.ndarray, size: int) -> np.ndarray:
+    """bool [fh, fw] -> f32 [1, size, size] of {0, 1}, by the server's rule (area resize, then >= half)."""
+    levels = np.where(mask, 255, 0).astype(np.uint8)
+    resized = np.asarray(Image.fromarray(levels, mode="L").resize((size, size), Image.BILINEAR))
+    return (resized >= 128).astype(np.float32)[None]
+
+
+def collate(items: list[dict], prompt_type: str) -> WindowBatch:
+    """Stack unbatched windows into one batch (loss steps are equal; context may differ, see below)."""
+    frames = min(x["images"].shape[0] for x in items)
+    if any(x["images"].shape[0] != frames for x in items):
+        # Windows near an episode's start are shorter. Cut the others' oldest context frames (never frame 0,
+        # the prompt frame) so the batch is rectangular; those windows then see a shorter memory.
+        cut = []
+        for x in items:
+            keep = [0, *range(x["images"].shape[0] - frames + 1, x["images"].shape[0])]
+            drop = x["images"].shape[0] - frames
+            cut.append({**{k: (v[keep] if k in ("images", "waypoints", "visibility") else v) for k, v in x.items()},
+                        "context_frames": x["context_frames"] - drop})  # fmt: skip
+        items = cut
+    stacked = {k: torch.stack([x[k] for x in items]) for k in items[0] if k != "context_frames"}
+    return WindowBatch(prompt_type=prompt_type, context_frames=items[0]["context_frames"],
+                       geometry_valid=torch.ones(len(items), dtype=torch.bool), **stacked)  # fmt: skip

@@ -1,0 +1,261 @@
+"""`uss-train`: supervised imitation of the simulator's teacher (paper appendix B), resumable and deterministic.
+
+    uss-train --config tiny --data /work/runs/data --out /work/runs/main/uss.pt --steps 2000
+    uss-train --config tiny --data /work/runs/data --out /work/runs/main/uss.pt --resume   # continue a run
+    uss-train --init main/uss.pt --data data --data dagger --out dagger/uss.pt --steps 600   # DAgger retrain
+
+One model for all four prompt types: step s trains a window with prompt type prompts[s % 4], so every type
+sees the same data and the same number of updates. Loss: L_wp + lambda_pres L_pres + lambda_wm L_wm with the
+EMA target (`training.window_loss`); AdamW with the backbone multiplier, cosine schedule with warm-up,
+gradient clipping (`training.train_step`). Written beside CKPT: CKPT.history.jsonl (one line per step) and
+CKPT.curves.png (every loss term). Same data, seed and arguments -> the same weights, resumed or not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.metadata
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from uss_serve.model_config import PROMPT_TYPES, USSConfig, get_config
+
+from .checkpoints import TrainingCheckpoint, load_training_checkpoint, save_training_checkpoint
+from .curves import plot_curves
+from .data import EpisodeStore, WindowSampler
+from .model import USS
+from .training import apply_freezing, build_optimizer, cosine_schedule, train_step
+
+# Arguments that fix the run: a resumed run must repeat them, or its schedule and data would silently change.
+_RECIPE_KEYS = ("seed", "steps", "loss_steps", "batch_size", "warmup", "prompts", "splits", "data")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="uss-train", description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)  # fmt: skip
+    p.add_argument("--config", default="tiny", help="model config name (uss_serve.model_config.CONFIGS)")
+    p.add_argument("--data", action="append", required=True, type=Path,
+                   help="uss-sim-data folder (repeat for several, e.g. the DAgger round's)")
+    p.add_argument("--out", required=True, type=Path, help="checkpoint to write, e.g. runs/main/uss.pt")
+    p.add_argument("--epochs", type=float, default=None,
+                   help="passes over the data, one pass = each frame a loss step once on average "
+                        "(default: the config's epochs; --steps overrides)")
+    p.add_argument("--steps", type=int, default=None, help="optimiser steps in all (overrides --epochs)")
+    p.add_argument("--seed", type=int, default=0, help="weights, window draws; the run is a function of it")
+    p.add_argument("--splits", default=None, help="comma list of splits to train on (default: all found)")
+    p.add_argument("--prompts", default=",".join(PROMPT_TYPES), help="prompt types, cycled one per step")
+    p.add_argument("--loss-steps", type=int, default=4, help="loss steps per window (after the context frames)")
+    p.add_argument("--batch-size", type=int, default=1, help="windows per step (paper: 1 per GPU)")
+    p.add_argument("--warmup", type=int, default=None, help="linear warm-up steps (default: 3%% of steps)")
+    p.add_argument("--lr", type=float, default=None, help="planner learning rate (default: the config's, 5e-5)")
+    p.add_argument("--backbone-lr-mult", type=float, default=None,
+                   help="learning-rate factor of the PE towers (default: the config's, 0.1)")
+    p.add_argument("--trainable-blocks", type=int, default=None,
+                   help="image-encoder blocks trained, counted from the last (default: the config's)")
+    p.add_argument("--memory-length", type=int, default=None, help="memory-bank frames (ablation: 0)")
+    p.add_argument("--no-world-model", action="store_true", help="ablation: train without L_wm and the EMA target")
+    p.add_argument("--init", type=Path, default=None,
+                   help="start from this checkpoint's weights and config (fresh optimiser and schedule)")
+    p.add_argument("--resume", action="store_true", help="continue --out from its last saved step")
+    p.add_argument("--stop-after", type=int, default=None,
+                   help="stop (checkpointed) after N steps of this invocation; --resume continues the same schedule")
+    p.add_argument("--save-every", type=int, default=200, help="checkpoint every N steps (and at the end)")
+    p.add_argument("--cache", type=Path, default=None, help="uncompressed frame cache (default: DATA/cache)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core box)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def model_config(args: argparse.Namespace) -> USSConfig:
+    """The config named by --config with the command line's overrides applied."""
+    cfg = get_config(args.config)
+    vision = cfg.vision
+    if args.trainable_blocks is not None:
+        if not 0 <= args.trainable_blocks <= vision.layers:
+            raise ValueError(f"--trainable-blocks: expected 0..{vision.layers}, got {args.trainable_blocks}")
+        vision = dataclasses.replace(vision, trainable_blocks=args.trainable_blocks)
+    changes = {"vision": vision}
+    if args.lr is not None:
+        changes["lr"] = args.lr
+    if args.backbone_lr_mult is not None:
+        changes["backbone_lr_mult"] = args.backbone_lr_mult
+    if args.memory_length is not None:
+        if args.memory_length < 0:
+            raise ValueError(f"--memory-length: expected >= 0 frames, got {args.memory_length}")
+        changes["memory_length"] = args.memory_length
+    if args.no_world_model:
+        changes["use_world_model"] = False
+    return cfg.replace(**changes)
+
+
+def side_paths(out: Path) -> tuple[Path, Path]:
+    """(history .jsonl, curves .png) written beside the checkpoint."""
+    return out.with_suffix(".history.jsonl"), out.with_suffix(".curves.png")
+
+
+def read_history(path: Path, upto: int) -> list[dict]:
+    """Logged steps < upto (a resumed run drops what was logged after its last checkpoint)."""
+    if not path.is_file():
+        return []
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [r for r in rows if r["step"] < upto]
+
+
+def simulator_version() -> str:
+    try:
+        return f"uss-sim {importlib.metadata.version('uss-sim')}"
+    except importlib.metadata.PackageNotFoundError:
+        return "uss-sim (version unknown: package not installed)"
+
+
+def _recipe(args: argparse.Namespace, steps: int, warmup: int, prompts: tuple[str, ...],
+            splits: tuple[str, ...] | None) -> dict:  # fmt: skip
+    return {"seed": args.seed, "steps": steps, "loss_steps": args.loss_steps, "batch_size": args.batch_size,
+            "warmup": warmup, "prompts": list(prompts), "splits": None if splits is None else list(splits),
+            "data": [str(d.resolve()) for d in args.data]}  # fmt: skip
+
+
+def _parse_list(value: str, allowed: tuple[str, ...] | None, name: str) -> tuple[str, ...]:
+    items = tuple(x.strip() for x in value.split(",") if x.strip())
+    if not items:
+        raise ValueError(f"{name}: expected a comma list, got {value!r}")
+    if allowed is not None:
+        bad = [x for x in items if x not in allowed]
+        if bad:
+            raise ValueError(f"{name}: {bad} not among {allowed}")
+    return items
+
+
+def run(args: argparse.Namespace) -> Path:
+    """Train as the arguments say; returns the checkpoint path."""
+    torch.set_num_threads(args.threads)
+    prompts = _parse_list(args.prompts, PROMPT_TYPES, "--prompts")
+    splits = _parse_list(args.splits, None, "--splits") if args.splits else None
+    if args.resume and args.init:
+        raise ValueError("--resume and --init: give one (resume continues --out; init starts a new run)")
+    if args.resume and not args.out.is_file():
+        raise FileNotFoundError(f"--resume: {args.out} does not exist (start the run without --resume)")
+    if not args.resume and args.out.exists():
+        raise FileExistsError(f"--out: {args.out} exists; pass --resume to continue it or choose another path")
+
+    resumed = load_training_checkpoint(args.out) if args.resume else None
+    init = load_training_checkpoint(args.init) if args.init else None
+    if resumed is not None:
+        cfg = resumed.config
+    elif init is not None:
+        cfg = init.config
+    else:
+        cfg = model_config(args)
+
+    cache = args.cache or (args.data[0] / "cache")
+    store = EpisodeStore(args.data, cache, splits)
+    sampler = WindowSampler(store, cfg, args.loss_steps, args.batch_size)
+    epochs = args.epochs if args.epochs is not None else cfg.epochs
+    steps = args.steps or max(1, math.ceil(epochs * sampler.windows / args.loss_steps / args.batch_size))
+    if steps < 2:
+        raise ValueError(f"--steps: expected >= 2, got {steps}")
+    warmup = args.warmup if args.warmup is not None else max(1, steps * 3 // 100)
+    recipe = _recipe(args, steps, warmup, prompts, splits)
+    if resumed is not None:
+        saved = resumed.meta.get("recipe", {})
+        differ = {k: (saved.get(k), recipe[k]) for k in _RECIPE_KEYS if saved.get(k) != recipe[k]}
+        if differ:
+            raise ValueError(f"--resume: arguments differ from the run being resumed (saved, given): {differ}")
+
+    torch.manual_seed(args.seed)
+    model = USS(cfg)
+    if init is not None:
+        model.load_state_dict(init.model_state, strict=True)
+    counts = apply_freezing(model)
+    optimizer = build_optimizer(model)
+    scheduler = cosine_schedule(optimizer, steps, warmup)
+    start = 0
+    if resumed is not None:
+        model.load_state_dict(resumed.model_state, strict=True)
+        optimizer.load_state_dict(resumed.optimizer_state["optimizer"])
+        scheduler.load_state_dict(resumed.optimizer_state["scheduler"])
+        start = resumed.step
+
+    meta = {
+        "trained_on": {"simulator": simulator_version(), "folders": [d.name for d in args.data], **store.summary()},
+        "recipe": recipe,
+        "objective": {"lambda_pres": cfg.lambda_pres, "lambda_wm": cfg.lambda_wm if cfg.use_world_model else 0.0,
+                      "ema_momentum": cfg.ema_momentum, "world_model": cfg.use_world_model,
+                      "memory_length": cfg.memory_length},  # fmt: skip
+        "optimiser": {"lr": cfg.lr, "backbone_lr_mult": cfg.backbone_lr_mult, "weight_decay": cfg.weight_decay,
+                      "grad_clip": cfg.grad_clip, "schedule": "cosine", "trainable_vision_blocks":
+                      cfg.vision.trainable_blocks, "parameters": counts},  # fmt: skip
+        "prompt_model": "one model for all prompt types " + ",".join(prompts) + " (one type per step, cycled)",
+        "init": args.init.name if args.init else None,
+    }
+    if init is not None:
+        meta["init_meta"] = {k: init.meta.get(k) for k in ("trained_on", "recipe", "steps")}
+    if resumed is not None:  # keep what later tools added (evaluation figures, DAgger notes)
+        meta = {**resumed.meta, **meta}
+
+    history_path, curves_path = side_paths(args.out)
+    history = read_history(history_path, start)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    history_path.write_text("".join(json.dumps(h) + "\n" for h in history))
+
+    def save(step: int) -> None:
+        meta["steps"] = step
+        meta["wall_s"] = meta.get("wall_s", 0.0) + time.perf_counter() - save.since
+        save.since = time.perf_counter()
+        state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()}
+        save_training_checkpoint(args.out, TrainingCheckpoint(cfg, model.state_dict(), state, step, dict(meta)))
+        if history:
+            plot_curves(history, curves_path, title=f"{args.out.name}: {cfg.name}, {step} steps")
+
+    save.since = time.perf_counter()
+    bar = tqdm(total=steps, initial=start, desc="uss-train", unit="step", disable=args.no_progress, mininterval=2)
+    smooth: dict[str, float] = {}
+    with history_path.open("a") as log:
+        stop = steps if args.stop_after is None else min(steps, start + args.stop_after)
+        for step in range(start, stop):
+            prompt_type = prompts[step % len(prompts)]
+            batch = sampler.sample(args.seed, step, prompt_type)
+            out = train_step(model, batch, optimizer, scheduler)
+            row = {"step": step, "prompt": prompt_type, **out}
+            history.append(row)
+            log.write(json.dumps(row) + "\n")
+            for k in ("total", "waypoint", "presence", "world_model"):
+                smooth[k] = out[k] if k not in smooth else 0.98 * smooth[k] + 0.02 * out[k]
+            bar.set_postfix({k[:5]: f"{v:.3f}" for k, v in smooth.items()} | {"lr": f"{out['lr']:.1e}"}, refresh=False)
+            bar.update(1)
+            if (step + 1) % args.save_every == 0 and step + 1 < stop:
+                log.flush()
+                save(step + 1)
+    bar.close()
+    save(stop)
+    return args.out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    for name in ("steps", "loss_steps", "batch_size", "save_every", "threads", "stop_after"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            parser.error(f"--{name.replace('_', '-')}: expected >= 1, got {value}")
+    try:
+        out = run(args)
+    except (ValueError, FileNotFoundError, FileExistsError, KeyError) as exc:
+        print(f"uss-train: error: {exc}", file=sys.stderr)
+        return 2
+    history, curves = side_paths(out)
+    print(f"uss-train: wrote {out}, {history.name}, {curves.name}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    sys.exit(main())

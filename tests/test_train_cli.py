@@ -1,0 +1,123 @@
+"""`uss-train` on a tiny simulator dataset: a few real steps, the checkpoint and its meta, history and curves,
+determinism for a seed, resuming equal to running straight through, the exporter reading the result, and
+errors that name the argument."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import torch._dynamo  # noqa: F401  (AdamW imports it lazily; loading triton after MuJoCo's EGL context segfaults)
+import uss_sim  # noqa: F401  (before anything imports mujoco: it selects the offscreen backend)
+from uss_export.checkpoints import load_training_checkpoint
+from uss_export.curves import moving_average, plot_curves
+from uss_export.exporter import build_model
+from uss_export.train_cli import main
+from uss_sim.dataset_cli import main as sim_data_main
+
+# Smallest run the tiny config allows: 2-frame memory, 2 loss steps per window.
+FAST = ["--memory-length", "2", "--loss-steps", "2", "--no-progress", "--lr", "3e-4"]
+
+
+@pytest.fixture(scope="module")
+def sim_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sim")
+    assert sim_data_main(["--out", str(root), "--split", "stt", "--episodes", "2", "--seed", "1",
+                          "--max-steps", "10"]) == 0  # fmt: skip
+    return root
+
+
+@pytest.fixture(scope="module")
+def straight(sim_data, tmp_path_factory):
+    """4 steps in one go (the reference the other runs are compared with)."""
+    out = tmp_path_factory.mktemp("run") / "a.pt"
+    assert main(["--data", str(sim_data), "--out", str(out), "--steps", "4", "--seed", "0", *FAST]) == 0
+    return out
+
+
+def _state(path):
+    return load_training_checkpoint(path).model_state
+
+
+def test_checkpoint_meta_history_and_curves(straight, sim_data):
+    ckpt = load_training_checkpoint(straight)
+    assert ckpt.step == 4 and ckpt.config.name == "tiny" and ckpt.config.memory_length == 2
+    assert ckpt.config.lr == 3e-4
+    trained_on = ckpt.meta["trained_on"]
+    assert trained_on["episodes"] == 2 and trained_on["splits"]["stt"]["seeds"] == [1, 2]
+    assert trained_on["simulator"].startswith("uss-sim ")
+    assert ckpt.meta["recipe"]["seed"] == 0 and ckpt.meta["steps"] == 4
+    assert set(ckpt.optimizer_state) == {"optimizer", "scheduler"}
+    rows = [json.loads(x) for x in straight.with_suffix(".history.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [0, 1, 2, 3]
+    assert [r["prompt"] for r in rows] == ["text", "point", "box", "mask"]  # one type per step, cycled
+    assert all(np.isfinite([r[k] for k in ("total", "waypoint", "presence", "world_model")]).all() for r in rows)
+    assert all(r["world_model"] > 0 for r in rows)  # 2 loss steps: one world-model target per window
+    assert straight.with_suffix(".curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the exporter reads the checkpoint and copies its meta into the provenance
+    model, provenance = build_model("tiny", str(straight))
+    assert provenance["trained"] is True and provenance["trained_on"]["episodes"] == 2
+    for name, value in model.state_dict().items():
+        torch.testing.assert_close(value, ckpt.model_state[name], rtol=0, atol=0)
+
+
+def test_training_moved_the_weights(straight):
+    torch.manual_seed(0)  # the run's seed: its initial weights
+    from uss_export.model import USS
+
+    init = USS(load_training_checkpoint(straight).config).state_dict()
+    trained = _state(straight)
+    assert not torch.equal(init["representation.proj.weight"], trained["representation.proj.weight"])
+    assert torch.equal(init["text.token_embedding.weight"], trained["text.token_embedding.weight"])  # frozen
+
+
+def test_resumed_run_equals_the_straight_run(straight, sim_data, tmp_path):
+    out = tmp_path / "b.pt"
+    args = ["--data", str(sim_data), "--out", str(out), "--steps", "4", "--seed", "0", *FAST]
+    assert main([*args, "--stop-after", "2"]) == 0
+    assert load_training_checkpoint(out).step == 2
+    assert main([*args, "--resume"]) == 0
+    a, b = _state(straight), _state(out)
+    assert a.keys() == b.keys()
+    for name in a:
+        torch.testing.assert_close(b[name], a[name], rtol=0, atol=0, msg=name)
+    rows = [json.loads(x) for x in out.with_suffix(".history.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [0, 1, 2, 3]
+
+
+def test_another_seed_gives_other_weights(straight, sim_data, tmp_path):
+    out = tmp_path / "c.pt"
+    assert main(["--data", str(sim_data), "--out", str(out), "--steps", "4", "--seed", "1", "--stop-after", "1",
+                 *FAST]) == 0  # fmt: skip
+    assert not torch.equal(_state(out)["representation.proj.weight"], _state(straight)["representation.proj.weight"])
+
+
+def test_errors_name_the_argument(straight, sim_data, tmp_path, capsys):
+    base = ["--data", str(sim_data), *FAST]
+    assert main([*base, "--out", str(straight), "--steps", "4"]) == 2
+    assert "--out" in capsys.readouterr().err
+    assert main([*base, "--out", str(straight), "--steps", "5", "--resume"]) == 2
+    assert "'steps': (4, 5)" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "x.pt"), "--steps", "4", "--resume"]) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "x.pt"), "--steps", "4", "--prompts", "text,scribble"]) == 2
+    assert "--prompts: ['scribble']" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "x.pt"), "--steps", "4", "--trainable-blocks", "9"]) == 2
+    assert "--trainable-blocks: expected 0..6, got 9" in capsys.readouterr().err
+    assert main(["--data", str(tmp_path), "--out", str(tmp_path / "x.pt"), "--steps", "4"]) == 2
+    assert "no index_" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([*base, "--out", str(tmp_path / "x.pt"), "--steps", "0"])
+    assert "--steps: expected >= 1, got 0" in capsys.readouterr().err
+
+
+def test_curves(tmp_path):
+    np.testing.assert_allclose(moving_average(np.array([1.0, 3.0, 5.0, 7.0]), 2), [1.0, 2.0, 4.0, 6.0])
+    with pytest.raises(ValueError, match="window"):
+        moving_average(np.ones(3), 0)
+    with pytest.raises(ValueError, match="history"):
+        plot_curves([], tmp_path / "x.png")
+    with pytest.raises(ValueError, match="lack"):
+        plot_curves([{"step": 0, "total": 1.0}], tmp_path / "x.png")

@@ -1,0 +1,157 @@
+"""Training data: simulator episodes into windows (frame choice, normalisation, labels, prompts), the server's
+mask rule, the DAgger writer, and every bad input. The episodes are written by the simulator itself into the
+test's tmp folder (2 short episodes), so the reader is tested against the real format."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import uss_sim  # noqa: F401  (before anything imports mujoco: it selects the offscreen backend)
+from uss_export import data as D
+from uss_export.dagger import collect
+from uss_export.training import TorchMemoryBank
+from uss_sim.dataset_cli import main as sim_data_main
+
+from uss_serve import model_config as mc
+from uss_serve.prompt_encoding import PromptSpec, model_mask
+
+CFG = mc.get_config("tiny").replace(memory_length=3)
+STEPS = 14  # frames per test episode (the episode cap)
+
+
+@pytest.fixture(scope="module")
+def sim_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sim")
+    assert sim_data_main(["--out", str(root), "--split", "dt", "--episodes", "2", "--seed", "3",
+                          "--max-steps", str(STEPS)]) == 0  # fmt: skip
+    return root
+
+
+@pytest.fixture(scope="module")
+def store(sim_data, tmp_path_factory):
+    return D.EpisodeStore([sim_data], tmp_path_factory.mktemp("cache"))
+
+
+def test_window_frames_prompt_frame_first_then_memory_then_loss_steps():
+    assert D.window_frames(0, 2, 3) == ([0, 1], 0)
+    assert D.window_frames(2, 2, 3) == ([0, 1, 2, 3], 2)
+    assert D.window_frames(4, 2, 3) == ([0, 1, 2, 3, 4, 5], 4)
+    # j - L > 1: frame 0 (the prompt frame) and then exactly the L frames before j
+    assert D.window_frames(10, 2, 3) == ([0, 7, 8, 9, 10, 11], 4)
+    assert D.window_frames(10, 1, 0) == ([0, 10], 1)
+    with pytest.raises(ValueError, match="loss_steps >= 1"):
+        D.window_frames(3, 0, 3)
+
+
+def test_bank_after_context_holds_the_servers_memory():
+    """Pushing the window's context frames leaves the L frames before j with ages L .. 1 (frame 0 evicted)."""
+    frames, context = D.window_frames(10, 2, CFG.memory_length)
+    bank = TorchMemoryBank(CFG, 1, like=torch.zeros(1))
+    stamps = torch.tensor(frames, dtype=torch.float32)
+    for t in range(context):
+        bank.push(torch.full((1, CFG.views, CFG.num_tokens, CFG.dim), float(stamps[t])))
+    memory, age, valid = bank.read()
+    ring = memory[0, 0, : CFG.memory_length, 0, 0]  # which frame each ring slot holds
+    held = {int(f): int(a) for f, a in zip(ring, age[0, : CFG.memory_length], strict=True)}
+    assert held == {7: 3, 8: 2, 9: 1}
+    assert valid[0, : CFG.memory_length].all() and not valid[0, -1]
+
+
+def test_index_and_summary(store, sim_data):
+    assert len(store) == 2
+    index = json.loads((sim_data / "index_dt.json").read_text())
+    assert [r.steps for r in store.records] == [e["steps"] for e in index["episodes"]]
+    summary = store.summary()
+    assert summary["episodes"] == 2 and summary["splits"]["dt"]["seeds"] == [3, 4]
+    assert summary["frames"] == sum(e["steps"] for e in index["episodes"])
+
+
+@pytest.mark.parametrize("prompt", mc.PROMPT_TYPES)
+def test_window_matches_the_episode(store, prompt):
+    sampler = D.WindowSampler(store, CFG, loss_steps=2)
+    ep = store.episode(0)
+    t = ep["frames"].shape[0]
+    j = t - 2
+    item = sampler.window(0, j, prompt)
+    frames, context = D.window_frames(j, 2, CFG.memory_length)
+    assert item["context_frames"] == context
+    want = (torch.from_numpy(np.asarray(ep["frames"][frames])).permute(0, 1, 4, 2, 3).float() / 255 - 0.5) / 0.5
+    torch.testing.assert_close(item["images"], want, rtol=0, atol=0)
+    np.testing.assert_array_equal(item["waypoints"].numpy(), ep["waypoints"][frames])
+    np.testing.assert_array_equal(item["visibility"].numpy(), ep["visibility"][frames])
+    batch = D.collate([item], prompt)
+    batch.validate(CFG)
+    if prompt == "box":
+        np.testing.assert_array_equal(batch.box[0].numpy(), ep["prompt_box"])
+    if prompt == "point":
+        np.testing.assert_array_equal(batch.point[0].numpy(), ep["prompt_point"])
+    if prompt == "text":
+        assert int(batch.token_ids[0, 0]) == 49406 and bool(batch.noun_mask[0].any())
+
+
+def test_mask_follows_the_servers_rule(store):
+    mask = store.episode(0)["prompt_mask"]
+    spec = PromptSpec("mask", 0, mask=mask.astype(np.uint8))
+    server = model_mask(spec, mask.shape, (64, 64))[0]  # [1, h, w]
+    np.testing.assert_array_equal(D.model_mask(mask, 64), server)
+
+
+def test_sampling_is_a_function_of_seed_and_step(store):
+    sampler = D.WindowSampler(store, CFG, loss_steps=2, batch_size=2)
+    a, b = sampler.sample(0, 5, "box"), sampler.sample(0, 5, "box")
+    torch.testing.assert_close(a.images, b.images, rtol=0, atol=0)
+    draws = {tuple(sampler.sample(0, s, "box").waypoints[:, -1].flatten().tolist()) for s in range(6)}
+    assert len(draws) > 1
+    assert a.images.shape[0] == 2
+    a.validate(CFG)
+
+
+def test_batch_of_unequal_windows_keeps_the_prompt_frame():
+    short = {"images": torch.zeros(3, 1), "waypoints": torch.zeros(3, 1), "visibility": torch.zeros(3, 1),
+             "box": torch.zeros(4), "intrinsics": torch.zeros(3, 4), "poses": torch.zeros(3, 7), "context_frames": 1}
+    long = {"images": torch.arange(5.0)[:, None], "waypoints": torch.zeros(5, 1), "visibility": torch.zeros(5, 1),
+            "box": torch.zeros(4), "intrinsics": torch.zeros(3, 4), "poses": torch.zeros(3, 7), "context_frames": 3}
+    batch = D.collate([short, long], "box")
+    assert batch.images[1, :, 0].tolist() == [0.0, 3.0, 4.0] and batch.context_frames == 1
+
+
+def test_bad_inputs_name_the_argument(store, sim_data, tmp_path):
+    with pytest.raises(FileNotFoundError, match="not a folder"):
+        D.read_index(tmp_path / "nope")
+    with pytest.raises(FileNotFoundError, match="no index_"):
+        D.read_index(tmp_path)
+    with pytest.raises(ValueError, match=r"splits: \['at'\] not found"):
+        D.read_index(sim_data, ("at",))
+    with pytest.raises(ValueError, match="roots"):
+        D.EpisodeStore([], tmp_path)
+    small = CFG.replace(vision=mc.VisionConfig(image_size=64, patch_size=16, width=64, layers=2, heads=2))
+    with pytest.raises(ValueError, match="frames are 128x128, the model input is 64x64"):
+        D.WindowSampler(store, small, loss_steps=2).window(0, 0, "box")
+    with pytest.raises(ValueError, match="prompt_type"):
+        D.WindowSampler(store, CFG).sample(0, 0, "scribble")
+    with pytest.raises(ValueError, match="loss_steps"):
+        D.WindowSampler(store, CFG, loss_steps=0)
+    with pytest.raises(ValueError, match="no episode has 100 frames"):
+        D.WindowSampler(store, CFG, loss_steps=100)
+
+
+def test_dagger_episodes_are_relabelled_by_the_teacher(tmp_path):
+    """The still policy drives (the robot never moves) but every label is the teacher's plan for that state."""
+    from uss_sim.policies import StillPolicy
+    from uss_sim.sim_robot import SimRobot
+
+    robot = SimRobot(views=3, image_size=128, max_steps=8)
+    try:
+        index = collect(robot, StillPolicy(), tmp_path, "dt", [11], ("box",), progress=False)
+    finally:
+        robot.close()
+    ep = D.EpisodeStore([tmp_path], tmp_path / "cache").episode(0)
+    assert json.loads(index.read_text())["episodes"][0]["prompt"] == "box"
+    assert ep["meta"]["dagger"] == {"policy": "still", "prompt": "box", "beta": 0.0, "teacher_steps": 0}
+    np.testing.assert_allclose(np.load(tmp_path / "dt_000011.npz")["commands"], 0.0)
+    poses = np.load(tmp_path / "dt_000011.npz")["robot_pose"]
+    np.testing.assert_allclose(poses, poses[:1].repeat(len(poses), 0), atol=1e-6)  # it stood still
+    assert np.abs(ep["waypoints"]).max() > 0.1  # while the teacher's plan moves
