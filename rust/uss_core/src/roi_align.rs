@@ -211,9 +211,11 @@ impl RoiAlign {
         // torchvision divides by max(gh * gw, 1) even when a negative side makes the loops empty.
         let count = (grid_h * grid_w).max(1) as f32;
         let (gh, gw) = (grid_h.max(0) as usize, grid_w.max(0) as usize);
+        let count_int = (grid_h * grid_w).max(1) as u64;
         let mut plan = BoxPlan {
             samples_per_bin: gh * gw,
             count,
+            count_reciprocal: count_int.is_power_of_two().then(|| 1.0 / count),
             samples: Vec::with_capacity(ph * pw * gh * gw),
         };
         for py in 0..ph {
@@ -235,6 +237,9 @@ impl RoiAlign {
 struct BoxPlan {
     samples_per_bin: usize,
     count: f32,
+    // 1 / count when count is a power of two: then x * (1 / count) is exactly x / count (both are the
+    // correctly rounded x / count), and a multiply costs a fraction of a vector division.
+    count_reciprocal: Option<f32>,
     samples: Vec<Sample>,
 }
 
@@ -277,101 +282,121 @@ fn bilinear_sample(y: f32, x: f32, height: usize, width: usize) -> Sample {
     }
 }
 
-/// Channels accumulated per pass: 32 f32 accumulators stay in registers (4 AVX or 8 SSE registers)
-/// across a bin's samples instead of round-tripping through memory.
-const LANES: usize = 32;
-
-/// Accumulate one box into `out` ([c, ph, pw]), with AVX2 when the CPU has it. The instruction set only
-/// changes the vector width: each channel's sum keeps its order and no multiply-add is fused, so every
-/// path gives the same bits.
+/// Accumulate one box into `out` ([c, ph, pw]) with the widest vectors the CPU has. The instruction set
+/// only changes the vector width: each channel's sum keeps its order and no multiply-add is fused
+/// (Rust never contracts), so every path gives the same bits. `LANES` channels are pooled per pass, as
+/// many as keep the accumulators in registers (8 AVX-512, 8 AVX or 8 SSE registers' worth).
 fn pool_box(plan: &BoxPlan, tokens: &[f32], c: usize, out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2, checked just above.
-        return unsafe { pool_box_avx2(plan, tokens, c, out) };
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F, checked just above.
+            return unsafe { pool_box_avx512(plan, tokens, c, out) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            return unsafe { pool_box_avx2(plan, tokens, c, out) };
+        }
     }
-    pool_box_generic(plan, tokens, c, out)
+    pool_box_generic::<32>(plan, tokens, c, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn pool_box_avx512(plan: &BoxPlan, tokens: &[f32], c: usize, out: &mut [f32]) {
+    pool_box_generic::<128>(plan, tokens, c, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn pool_box_avx2(plan: &BoxPlan, tokens: &[f32], c: usize, out: &mut [f32]) {
-    pool_box_generic(plan, tokens, c, out)
+    pool_box_generic::<64>(plan, tokens, c, out)
 }
 
 #[inline(always)]
-fn pool_box_generic(plan: &BoxPlan, tokens: &[f32], c: usize, out: &mut [f32]) {
+fn pool_box_generic<const LANES: usize>(plan: &BoxPlan, tokens: &[f32], c: usize, out: &mut [f32]) {
     // Channel blocks outermost: a block of every token row the box touches stays in L1 while all bins
-    // sample it, and the block's output [N, ph, pw] is one contiguous run.
+    // sample it. Each block is pooled bin-major into `scratch` ([bins, N], whole-vector stores and
+    // divisions), then transposed into its contiguous run of the [c, ph, pw] output.
+    let bins = out.len() / c;
+    let mut scratch = vec![0f32; bins * LANES];
     let mut c0 = 0;
     while c0 + LANES <= c {
-        pool_block::<LANES>(plan, tokens, c, c0, out);
+        pool_block::<LANES>(
+            plan,
+            tokens,
+            c,
+            c0,
+            &mut scratch,
+            &mut out[c0 * bins..(c0 + LANES) * bins],
+        );
         c0 += LANES;
     }
     while c0 + 8 <= c {
-        pool_block::<8>(plan, tokens, c, c0, out);
+        pool_block::<8>(
+            plan,
+            tokens,
+            c,
+            c0,
+            &mut scratch,
+            &mut out[c0 * bins..(c0 + 8) * bins],
+        );
         c0 += 8;
     }
     while c0 < c {
-        pool_block::<1>(plan, tokens, c, c0, out);
+        pool_block::<1>(
+            plan,
+            tokens,
+            c,
+            c0,
+            &mut scratch,
+            &mut out[c0 * bins..(c0 + 1) * bins],
+        );
         c0 += 1;
     }
 }
 
-/// Channels c0..c0+N of every bin of one box.
+/// Channels c0..c0+N of every bin of one box into `out` ([N, bins]).
 #[inline(always)]
 fn pool_block<const N: usize>(
     plan: &BoxPlan,
     tokens: &[f32],
     c: usize,
     c0: usize,
+    scratch: &mut [f32],
     out: &mut [f32],
 ) {
-    let bins = out.len() / c;
-    for bin in 0..bins {
-        let samples = &plan.samples[bin * plan.samples_per_bin..(bin + 1) * plan.samples_per_bin];
-        pool_channels::<N>(
-            samples,
-            tokens,
-            c,
-            c0,
-            plan.count,
-            &mut out[c0 * bins + bin..],
-            bins,
-        );
-    }
-}
-
-/// Channels c0..c0+N of one bin: sum the bin's samples in order, divide by the count, and store channel
-/// c0+i at `out[i * bins]` (the output is [c, ph, pw]).
-#[inline(always)]
-fn pool_channels<const N: usize>(
-    samples: &[Sample],
-    tokens: &[f32],
-    c: usize,
-    c0: usize,
-    count: f32,
-    out: &mut [f32],
-    bins: usize,
-) {
+    let bins = out.len() / N;
     let row = |p: usize| -> &[f32; N] {
         let start = p * c + c0;
         tokens[start..start + N]
             .try_into()
             .expect("a slice of N channels")
     };
-    let mut acc = [0f32; N];
-    for sample in samples {
-        let [p1, p2, p3, p4] = sample.pos;
-        let [w1, w2, w3, w4] = sample.w;
-        let (f1, f2, f3, f4) = (row(p1), row(p2), row(p3), row(p4));
-        for i in 0..N {
-            // torchvision: output_val += w1*f1 + w2*f2 + w3*f3 + w4*f4, evaluated left to right.
-            acc[i] += ((w1 * f1[i] + w2 * f2[i]) + w3 * f3[i]) + w4 * f4[i];
+    let pooled = &mut scratch[..bins * N];
+    for (bin, dst) in pooled.chunks_exact_mut(N).enumerate() {
+        let mut acc = [0f32; N];
+        for sample in &plan.samples[bin * plan.samples_per_bin..(bin + 1) * plan.samples_per_bin] {
+            let [p1, p2, p3, p4] = sample.pos;
+            let [w1, w2, w3, w4] = sample.w;
+            let (f1, f2, f3, f4) = (row(p1), row(p2), row(p3), row(p4));
+            for i in 0..N {
+                // torchvision: output_val += w1*f1 + w2*f2 + w3*f3 + w4*f4, evaluated left to right.
+                acc[i] += ((w1 * f1[i] + w2 * f2[i]) + w3 * f3[i]) + w4 * f4[i];
+            }
+        }
+        match plan.count_reciprocal {
+            Some(r) => dst.iter_mut().zip(acc).for_each(|(d, a)| *d = a * r),
+            None => dst
+                .iter_mut()
+                .zip(acc)
+                .for_each(|(d, a)| *d = a / plan.count),
         }
     }
-    for (i, a) in acc.iter().enumerate() {
-        out[i * bins] = a / count;
+    for (i, channel) in out.chunks_exact_mut(bins).enumerate() {
+        for (o, bin) in channel.iter_mut().zip(pooled.chunks_exact(N)) {
+            *o = bin[i];
+        }
     }
 }
 
@@ -428,6 +453,30 @@ mod tests {
         op.run(tokens.view(), (2, 2), boxes.view(), &mut a).unwrap();
         op.run(strided, (2, 2), boxes.view(), &mut b).unwrap();
         assert_eq!(a, b);
+    }
+
+    #[test]
+    fn every_vector_width_gives_the_same_bits() {
+        // 300 channels exercise the wide, 8-wide and 1-wide passes; weights are irrational-ish.
+        let (h, w, c) = (5, 7, 300);
+        let tokens: Vec<f32> = (0..h * w * c)
+            .map(|i| ((i * 7919) % 1000) as f32 / 37.0 - 13.0)
+            .collect();
+        let op = RoiAlign::new((3, 2), 0.7, -1, true).unwrap();
+        let plan = op.plan_box(0, [0.3, -1.2, 8.9, 5.1], (h, w)).unwrap();
+        let mut reference = vec![0f32; c * 6];
+        pool_box_generic::<1>(&plan, &tokens, c, &mut reference);
+        let mut out = vec![0f32; c * 6];
+        pool_box_generic::<32>(&plan, &tokens, c, &mut out);
+        assert_eq!(out, reference);
+        pool_box(&plan, &tokens, c, &mut out); // whatever this CPU dispatches to
+        assert_eq!(out, reference);
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 is present, checked just above.
+            unsafe { pool_box_avx2(&plan, &tokens, c, &mut out) };
+            assert_eq!(out, reference);
+        }
     }
 
     #[test]
