@@ -134,35 +134,18 @@ impl Preprocess {
             }
         }
         self.check_out(out.len(), frames.len())?;
-        let table = self.table_as::<T>();
-        for_each_chunk(out, 3 * self.height * self.width, |i, view_out| {
+        self.run_views("frames", out, |i, source| {
             let frame = &frames[i];
             let (h, w, _) = frame.dim();
-            with_scratch(|scratch| {
-                let Scratch {
-                    resizer,
-                    source,
-                    resized,
-                } = scratch;
-                let pixels = match frame.as_slice() {
-                    Some(pixels) => pixels,
-                    None => {
-                        // Strided views (crops, channel flips, Fortran order) are gathered once into
-                        // the per-thread buffer: fast_image_resize reads contiguous rows only.
-                        source.clear();
-                        source.extend(frame.iter());
-                        source.as_slice()
-                    }
-                };
-                self.resize_normalise(
-                    &format!("frames[{i}]"),
-                    pixels,
-                    (h, w),
-                    &table,
-                    resizer,
-                    resized,
-                    view_out,
-                )
+            Ok(match frame.as_slice() {
+                Some(pixels) => Loaded::Borrowed(pixels, (h, w)),
+                None => {
+                    // Strided views (crops, channel flips, Fortran order) are gathered once into the
+                    // per-thread buffer: fast_image_resize reads contiguous rows only.
+                    source.clear();
+                    source.extend(frame.iter());
+                    Loaded::InSource((h, w))
+                }
             })
         })
     }
@@ -171,17 +154,33 @@ impl Preprocess {
     pub fn run_jpegs<T: OutputElement>(&self, jpegs: &[&[u8]], out: &mut [T]) -> Result<()> {
         check_views("jpegs", jpegs.len())?;
         self.check_out(out.len(), jpegs.len())?;
+        self.run_views("jpegs", out, |i, source| {
+            let size = decode_jpeg_into(&format!("jpegs[{i}]"), jpegs[i], source)?;
+            Ok(Loaded::InSource(size))
+        })
+    }
+
+    /// For each view i (spread over the thread budget): `load(i, source)` yields its [H, W, 3] pixels,
+    /// which are resized and normalised into block i of `out`. `kind` names the views in errors.
+    fn run_views<'a, T: OutputElement>(
+        &self,
+        kind: &str,
+        out: &mut [T],
+        load: impl Fn(usize, &mut Vec<u8>) -> Result<Loaded<'a>> + Sync,
+    ) -> Result<()> {
         let table = self.table_as::<T>();
         for_each_chunk(out, 3 * self.height * self.width, |i, view_out| {
-            let arg = format!("jpegs[{i}]");
             with_scratch(|scratch| {
                 let Scratch {
                     resizer,
                     source,
                     resized,
                 } = scratch;
-                let size = decode_jpeg_into(&arg, jpegs[i], source)?;
-                self.resize_normalise(&arg, source, size, &table, resizer, resized, view_out)
+                let (pixels, size) = match load(i, source)? {
+                    Loaded::Borrowed(pixels, size) => (pixels, size),
+                    Loaded::InSource(size) => (source.as_slice(), size),
+                };
+                self.resize_normalise((kind, i), pixels, size, &table, resizer, resized, view_out)
             })
         })
     }
@@ -206,11 +205,11 @@ impl Preprocess {
         self.table.map(|channel| channel.map(T::from_f32))
     }
 
-    /// One view: `pixels` ([H, W, 3] contiguous) -> `out` ([3, h, w]).
+    /// One view: `pixels` ([H, W, 3] contiguous) -> `out` ([3, h, w]); `view` = (kind, index) for errors.
     #[allow(clippy::too_many_arguments)]
     fn resize_normalise<T: OutputElement>(
         &self,
-        arg: &str,
+        (kind, index): (&str, usize),
         pixels: &[u8],
         (src_h, src_w): (usize, usize),
         table: &[[T; 256]; 3],
@@ -225,7 +224,7 @@ impl Preprocess {
         }
         let resize_error = |e: &dyn std::fmt::Display| {
             CoreError::value(
-                arg,
+                format!("{kind}[{index}]"),
                 format!("a {src_h}x{src_w} frame fast_image_resize refused ({e})"),
                 "an RGB frame",
             )
@@ -245,6 +244,12 @@ impl Preprocess {
         normalise_planes(resized, table, out);
         Ok(())
     }
+}
+
+/// Where a view's [H, W, 3] pixels are: in the caller's frame, or in the per-thread `source` buffer.
+enum Loaded<'a> {
+    Borrowed(&'a [u8], (usize, usize)),
+    InSource((usize, usize)),
 }
 
 fn check_views(arg: &str, views: usize) -> Result<()> {

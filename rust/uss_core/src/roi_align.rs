@@ -317,43 +317,37 @@ unsafe fn pool_box_avx2(plan: &BoxPlan, tokens: &[f32], c: usize, out: &mut [f32
 fn pool_box_generic<const LANES: usize>(plan: &BoxPlan, tokens: &[f32], c: usize, out: &mut [f32]) {
     // Channel blocks outermost: a block of every token row the box touches stays in L1 while all bins
     // sample it. Each block is pooled bin-major into `scratch` ([bins, N], whole-vector stores and
-    // divisions), then transposed into its contiguous run of the [c, ph, pw] output.
+    // divisions), then transposed into its contiguous run of the [c, ph, pw] output. Blocks of LANES
+    // channels, then 8, then 1 cover any channel count with register-sized accumulators.
+    let mut scratch = vec![0f32; (out.len() / c) * LANES];
+    let c0 = pool_blocks::<LANES>(plan, tokens, c, 0, &mut scratch, out);
+    let c0 = pool_blocks::<8>(plan, tokens, c, c0, &mut scratch, out);
+    pool_blocks::<1>(plan, tokens, c, c0, &mut scratch, out);
+}
+
+/// Pool whole blocks of N channels from channel `c0` on; returns the first channel left over.
+#[inline(always)]
+fn pool_blocks<const N: usize>(
+    plan: &BoxPlan,
+    tokens: &[f32],
+    c: usize,
+    mut c0: usize,
+    scratch: &mut [f32],
+    out: &mut [f32],
+) -> usize {
     let bins = out.len() / c;
-    let mut scratch = vec![0f32; bins * LANES];
-    let mut c0 = 0;
-    while c0 + LANES <= c {
-        pool_block::<LANES>(
+    while c0 + N <= c {
+        pool_block::<N>(
             plan,
             tokens,
             c,
             c0,
-            &mut scratch,
-            &mut out[c0 * bins..(c0 + LANES) * bins],
+            scratch,
+            &mut out[c0 * bins..(c0 + N) * bins],
         );
-        c0 += LANES;
+        c0 += N;
     }
-    while c0 + 8 <= c {
-        pool_block::<8>(
-            plan,
-            tokens,
-            c,
-            c0,
-            &mut scratch,
-            &mut out[c0 * bins..(c0 + 8) * bins],
-        );
-        c0 += 8;
-    }
-    while c0 < c {
-        pool_block::<1>(
-            plan,
-            tokens,
-            c,
-            c0,
-            &mut scratch,
-            &mut out[c0 * bins..(c0 + 1) * bins],
-        );
-        c0 += 1;
-    }
+    c0
 }
 
 /// Channels c0..c0+N of every bin of one box into `out` ([N, bins]).
