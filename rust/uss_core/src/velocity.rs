@@ -1,4 +1,4 @@
-//! Waypoints -> velocity command, the paper's deployment rule (USS §"Real-world deployment").
+//! Waypoints -> velocity command, the paper's deployment rule (appendix "Real-World Deployment Details").
 //!
 //! Robot frame at the time of the frame: +x forward, +y left, +yaw counter-clockwise; metres, seconds,
 //! radians. With waypoints w_0..w_{m-1} (metres) and a fixed horizon T (seconds):
