@@ -29,8 +29,9 @@ def test_short_run_gives_all_prompt_types_over_both_transports(server, tmp_path,
     runs = {(r["transport"], r["prompt"]): r for r in report["runs"]}
     assert set(runs) == {(t, k) for t in ("http", "ws") for k in P.PROMPT_TYPES}
     for run in runs.values():
-        assert run["streams"] == 2 and run["steps"] > 0 and run["errors"] == []
-        assert run["fps"] == pytest.approx(run["steps"] / 0.5, rel=1e-3)
+        assert run["streams"] == 2 and run["steps"] > 0 and run["errors"] == [], {**run, "latencies_ms": "..."}
+        assert run["seconds"] >= 0.5 and run["fps"] == pytest.approx(run["steps"] / run["seconds"], rel=1e-2)
+        assert run["steps"] >= 2 * 5  # --min-steps 5 (the default) for each of the 2 streams
         assert run["fps_per_stream"] == pytest.approx(run["fps"] / 2, rel=1e-3)
         lat = run["latency_ms"]
         assert 0 < lat["p50"] <= lat["p90"] <= lat["p99"] and len(run["latencies_ms"]) == run["steps"]

@@ -140,7 +140,7 @@ def when(log, predicate, action, timeout=60.0):
 
 
 def run_robot(url, image_args, log, steps, *extra):
-    flags = f"--point 64,48 --steps {steps} --rate 20 --print-every 0".split()
+    flags = f"--point 64,48 --steps {steps} --rate 20 --print-every 0 --reply-timeout 5".split()  # extra may override
     return main(["--server", url, *image_args, *flags, "--log-file", str(log), *extra])
 
 
@@ -173,6 +173,7 @@ def test_stalled_server_stops_the_robot_at_the_deadline(server, image_args, tmp_
         stalled["at"] = time.monotonic()
         server.proc.send_signal(signal.SIGSTOP)  # the link stays up, the replies stop
         time.sleep(1.5)
+        stalled["resumed"] = time.monotonic()
         server.proc.send_signal(signal.SIGCONT)
 
     watcher = when(log, lambda r: len(results(r)) >= 3, stall)
@@ -182,12 +183,15 @@ def test_stalled_server_stops_the_robot_at_the_deadline(server, image_args, tmp_
         watcher.join(5)
         server.proc.send_signal(signal.SIGCONT)
     records = read_log(log)
-    stop = next(r for r in events(records, "watchdog") if r["reason"] == "deadline" and r["t"] > stalled["at"])
+    # The last command executed before the server came back, and the stop that followed it.
+    last = [r for r in results(records) if r["told"] is not None and r["t"] < stalled["resumed"]][-1]
+    assert any(last["told"]), "the stall must catch the robot moving for the deadline to matter"
+    stop = next(r for r in events(records, "watchdog") if r["reason"] == "deadline" and r["t"] >= last["t"])
     # last_fresh: capture time of the last executed command's frames + the deadline
     assert stop["last_fresh"] <= stop["at"] <= stop["last_fresh"] + SLACK, stop
-    assert stop["at"] <= stalled["at"] + DEADLINE + SLACK
+    assert stop["at"] <= max(stalled["at"], last["t"]) + DEADLINE + SLACK < stalled["resumed"]
     assert any(r["outcome"] == "timeout" for r in records if r["kind"] == "step")
-    after = [r for r in results(records) if r["t"] > stalled["at"] + 1.5]
+    after = [r for r in results(records) if r["t"] > stalled["resumed"]]
     assert after and all(r["session"] == results(records)[0]["session"] for r in after)  # the run went on
 
 
@@ -212,9 +216,10 @@ def test_killed_server_stops_the_robot_then_the_session_is_recreated(server, ima
         relay.close()
         first.stop()
     records = read_log(log)
-    stop = next(r for r in events(records, "watchdog") if r["t"] > killed["at"])
-    assert stop["reason"].startswith("link down"), stop
-    assert stop["at"] - killed["at"] <= DEADLINE + SLACK  # at once, not only at the deadline
+    stops = [r for r in events(records, "watchdog") if r["t"] > killed["at"]]
+    assert stops[0]["at"] - killed["at"] <= DEADLINE + SLACK  # stopped within the deadline (or sooner)
+    link = next(r for r in stops if r["reason"].startswith("link down"))  # and told why: the link is gone
+    assert link["at"] - killed["at"] <= DEADLINE + SLACK
     (recreated,) = events(records, "recreated")
     assert "stored first frame and prompt" in recreated["message"]
     steps = results(records)

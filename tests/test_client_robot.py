@@ -59,7 +59,8 @@ def read_log(path):
 
 
 def robot(server, views, source_args, prompt_args, log, *extra):
-    flags = f"--steps {STEPS} --rate 50 --print-every 0".split()
+    # a generous reply timeout: on a loaded CI machine a step can take a second; timeouts are tested elsewhere
+    flags = f"--steps {STEPS} --rate 50 --print-every 0 --reply-timeout 10".split()
     return main(["--server", server.ws, *source_args, *prompt_args, *flags, "--log-file", str(log), *extra])
 
 
@@ -151,6 +152,7 @@ def test_record_then_replay_reproduces_the_replies(server, views, video, tmp_pat
     assert [r["record"] for r in records] == ["header", "start"] + ["step"] * STEPS
     assert records[0]["metadata"]["views"] == views and records[0]["encoding"].startswith("JPEG")
     assert all(isinstance(f, bytes) for r in records[1:] for f in r["frames"])
+    assert "secret" not in records[1]["reply"]  # the session's credential stays out of the file
     capsys.readouterr()
 
     replay_log = tmp_path / "replay.jsonl"

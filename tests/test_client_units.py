@@ -64,10 +64,16 @@ def test_watchdog_stops_at_once_when_the_link_drops_and_on_close():
     dog.check()
     assert ctl.history[-1][1:] == (0.0, 0.0, 0.0)
     assert dog.stops[-1].reason == "link down: connection reset"
+    # a fresh command that arrives before the thread ran does not cancel the stop: stop, then move
+    dog.link_down("reset again")
+    dog.feed(0.2, 0.0, 0.0, captured=clock.now)
+    dog.check()
+    assert [c[1:] for c in ctl.history][-2:] == [(0.0, 0.0, 0.0), (0.2, 0.0, 0.0)]
+    assert dog.stops[-1].reason == "link down: reset again"
     dog.close()
     assert dog.stops[-1].reason == "close" and ctl.history[-1][1:] == (0.0, 0.0, 0.0)
     dog.close()  # idempotent
-    assert dog.stops[-1].reason == "close" and len(dog.stops) == 2
+    assert dog.stops[-1].reason == "close" and len(dog.stops) == 3
 
 
 def test_watchdog_thread_stops_a_robot_whose_commands_stop_coming():
@@ -207,7 +213,7 @@ def test_jpeg_encoder_backends_agree_and_raw_frames_pass_as_they_are():
     raw = FrameEncoder(None).encode([frame[:, ::-1]])  # a strided view goes out C-contiguous
     assert raw[0].flags.c_contiguous
     np.testing.assert_array_equal(raw[0], frame[:, ::-1])
-    with pytest.raises(ValueError, match="jpeg quality must be an int in 1..100, got 0"):
+    with pytest.raises(ValueError, match="--jpeg-quality must be an int in 1..100, got 0"):
         JpegEncoder(0)
     with pytest.raises(ValueError, match=r"frames\[0\] must be a uint8 \[H, W, 3\] RGB array, got float32"):
         FrameEncoder(None).encode([frame.astype(np.float32)])

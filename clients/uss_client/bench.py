@@ -45,8 +45,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prompt", default="all", choices=(*P.PROMPT_TYPES, "all"), help="prompt type(s) to measure")
     p.add_argument("--transport", default="both", choices=("http", "ws", "both"))
     p.add_argument("--streams", type=int, default=1, help="concurrent robot sessions (K)")
-    p.add_argument("--seconds", type=float, default=10.0, help="measured seconds per (transport, prompt) run")
+    p.add_argument("--seconds", type=float, default=10.0, help="measured seconds (at least) per run")
     p.add_argument("--warmup", type=float, default=2.0, help="seconds stepped before each window opens")
+    p.add_argument(
+        "--min-steps",
+        type=int,
+        default=5,
+        help="each window stays open until every stream has this many replies in it (FPS is over its real length)",
+    )
     p.add_argument(
         "--rounds",
         type=int,
@@ -149,9 +155,9 @@ class _Phase:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     size = parse_size(args.size)
-    for name in ("streams", "rounds"):
+    for name in ("streams", "rounds", "min_steps"):
         if getattr(args, name) < 1:
-            raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if not args.seconds > 0 or args.warmup < 0:
         raise ValueError(f"--seconds must be > 0 and --warmup >= 0, got {args.seconds} and {args.warmup}")
     http_base(args.server)  # checks the URL
@@ -191,35 +197,40 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     per_run = args.warmup + args.seconds
     phases = len(prompts) * (len(transports) + (baseline_obj is not None)) * args.rounds
     progress = Progress(per_run * phases, args.quiet)
-    # Interleaved: each prompt's transports and its baseline run back to back, round after round, so that the
-    # load of a shared machine drifts into all of them alike rather than into whichever ran last.
+    # Interleaved: each prompt's transports and its baseline run back to back, round after round, and each
+    # round starts one prompt type later, so that the load of a shared machine drifts into all of them alike
+    # rather than into whichever always ran first.
     streams: dict[tuple[str, str], list] = {(t, k): [] for t in transports for k in prompts}
+    measured: dict[tuple[str, str], float] = {(t, k): 0.0 for t in transports for k in prompts}  # window seconds
     base_results: dict[str, list] = {k: [] for k in prompts}
     try:
         for r in range(args.rounds):
-            for kind in prompts:
+            for kind in prompts[r % len(prompts) :] + prompts[: r % len(prompts)]:
                 prompt = bench_prompt(kind, size)
                 for transport in transports:
                     name = f"{transport} {kind}" + (f" (round {r + 1}/{args.rounds})" if args.rounds > 1 else "")
                     with progress.phase(name, per_run):
                         load = run_ws if transport == "ws" else run_http
                         url = ws_url if transport == "ws" else base
-                        streams[transport, kind] += load(
-                            url, args.token, prompt, frames, args.streams, args.warmup, args.seconds
+                        got, seconds = load(
+                            url, args.token, prompt, frames, args.streams, args.warmup, args.seconds, args.min_steps
                         )
+                    streams[transport, kind] += got
+                    measured[transport, kind] += seconds
                 if baseline_obj is not None:
                     with progress.phase(f"in-process {kind}", per_run):
-                        base_results[kind].append(baseline_obj.run(kind, frames, args.seconds, args.warmup, decoded))
+                        base_results[kind].append(
+                            baseline_obj.run(kind, frames, args.seconds, args.warmup, decoded, args.min_steps)
+                        )
     finally:
         progress.close()
-    seconds = args.seconds * args.rounds
-    runs = [summarise_run(t, k, streams[t, k], seconds, args.streams) for t in transports for k in prompts]
+    runs = [summarise_run(t, k, streams[t, k], measured[t, k], args.streams) for t in transports for k in prompts]
     baseline: dict[str, Any] = {"available": False, "reason": reason}
     if baseline_obj is not None:
         baseline = {
             "available": True,
             **baseline_obj.describe(),
-            "runs": [summarise_baseline(k, base_results[k], seconds) for k in prompts],
+            "runs": [summarise_baseline(k, base_results[k]) for k in prompts],
         }
     return {
         "created": started,
@@ -233,6 +244,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "seconds": args.seconds,
             "warmup": args.warmup,
             "rounds": args.rounds,
+            "min_steps": args.min_steps,
             "size": args.size,
             "jpeg": args.jpeg,
             "jpeg_quality": args.jpeg_quality,

@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from uss_client.bench_load import Window
+
 TEXT_TOKENS = 4  # pooled + "person", "red", "shirt" of bench_load.TEXT_PROMPT
 PROMPT_TOKENS = {"text": TEXT_TOKENS, "box": None, "point": None, "mask": 0}  # None: from the config
 
@@ -134,8 +136,10 @@ class Baseline:
         seconds: float,
         warmup: float,
         decoded: list[list[np.ndarray]],
+        min_steps: int = 5,
     ) -> dict[str, Any]:
-        """Steps per second over `seconds` after `warmup`, cycling through the frame sets.
+        """Steps completed in a window of at least `seconds` after `warmup` (and at least `min_steps` of them),
+        cycling through the frame sets; returns steps, the window's length and the step latencies.
 
         frame_sets: as the server receives them (JPEG bytes or raw arrays); decoded: the same as uint8 RGB,
         used in graph mode."""
@@ -166,13 +170,11 @@ class Baseline:
             feeds["memory_valid"] = valid
 
         latencies: list[float] = []
-        began = time.perf_counter()
-        opens, closes = began + warmup, began + warmup + seconds
+        window = Window(1, seconds, min_steps)  # the same window rule as the server runs
+        window.open(warmup)
         i = 0
-        while True:
-            t0 = time.perf_counter()
-            if t0 >= closes:
-                break
+        while not window.is_closed(time.monotonic()):
+            t0 = time.monotonic()
             frames = frame_sets[i % len(frame_sets)]
             if bank is not None:
                 if isinstance(frames[0], bytes):
@@ -190,12 +192,11 @@ class Baseline:
             out = dict(zip(self.outputs, self.session.run(self.outputs, feeds), strict=True))
             if bank is not None:
                 bank.push(np.ascontiguousarray(out["frame_tokens"][0]))
-            t1 = time.perf_counter()
-            if opens <= t1 <= closes:  # the same rule as the server streams' window: completed inside it
+            t1 = time.monotonic()
+            if window.count(0, t1):
                 latencies.append((t1 - t0) * 1000.0)
             i += 1
-        steps = len(latencies)
-        return {"steps": steps, "fps": steps / seconds if seconds > 0 else 0.0, "latencies_ms": latencies}
+        return {"steps": len(latencies), "seconds": window.length, "latencies_ms": latencies}
 
     def describe(self) -> dict[str, Any]:
         return {

@@ -3,8 +3,8 @@
 Each stream is one session that sends its next step when the previous reply arrives (one in flight, like
 `uss-robot`), cycling through a few pre-encoded frame sets so that the client spends no CPU on encoding
 during the window (on a 2-core loopback test the client shares the cores with the server). Streams warm up
-together; a step counts when its reply arrives inside the window (completions per second). Latency is the
-client's own clock from send to reply.
+together; a step counts when its reply arrives inside the window (completions per second over the window's
+actual length, see `Window`). Latency is the client's own clock from send to reply.
 """
 
 from __future__ import annotations
@@ -85,84 +85,137 @@ class StreamStats:
     server_dropped: int = 0  # the session's own count at its last reply
 
 
-@dataclass
 class Window:
-    opens: float  # time.monotonic()
-    closes: float
+    """The measured window of one run, shared by its K streams.
 
-    def holds(self, answered: float) -> bool:
-        return self.opens <= answered <= self.closes
+    It opens `warmup` s after the last stream has started and closes once `seconds` have passed and every
+    live stream has had `min_steps` replies inside it (so that a slow machine still gives percentiles worth
+    the name), or at the latest after `cap` seconds. A reply counts when it arrives inside the window.
+    """
+
+    def __init__(self, streams: int, seconds: float, min_steps: int) -> None:
+        self.seconds = seconds
+        self.min_steps = min_steps
+        self.cap = max(10 * seconds, seconds + 30)
+        self.opens = float("inf")  # time.monotonic()
+        self.closed_at: float | None = None
+        self._counts = [0] * streams
+        self._live = [True] * streams
+        self._lock = threading.Lock()
+
+    def open(self, warmup: float) -> None:
+        self.opens = time.monotonic() + warmup
+
+    def count(self, stream: int, answered: float) -> bool:
+        with self._lock:
+            if answered < self.opens or (self.closed_at is not None and answered > self.closed_at):
+                return False
+            self._counts[stream] += 1
+            return True
+
+    def retire(self, stream: int) -> None:
+        """A stream that failed: the window no longer waits for its replies."""
+        with self._lock:
+            self._live[stream] = False
+
+    def is_closed(self, now: float) -> bool:
+        with self._lock:
+            if self.closed_at is None and now >= self.opens + self.seconds:
+                waiting = [c for c, live in zip(self._counts, self._live, strict=True) if live]
+                if min(waiting, default=self.min_steps) >= self.min_steps or now >= self.opens + self.cap:
+                    self.closed_at = now
+            return self.closed_at is not None
+
+    @property
+    def length(self) -> float:
+        """Seconds the window was open (once closed)."""
+        return 0.0 if self.closed_at is None else self.closed_at - self.opens
 
 
-def _account(stats: StreamStats, window: Window, sent: float, answered: float, reply: dict[str, Any]) -> None:
+def _account(stats: StreamStats, window: Window, stream: int, sent: float, answered: float, reply: dict) -> None:
     kind = reply.get(P.F_TYPE)
-    if not window.holds(answered):
+    if kind not in (P.RESULT, P.DROPPED) or not window.count(stream, answered):
         return
     if kind == P.RESULT:
         stats.steps += 1
         stats.latencies_ms.append((answered - sent) * 1000.0)
         stats.timings.append(dict(reply.get(P.R_TIMING, {})))
         stats.server_dropped = int(reply.get(P.R_DROPPED, 0))
-    elif kind == P.DROPPED:
+    else:
         stats.dropped += 1
 
 
 async def _ws_stream(
-    url: str, token: str | None, prompt: dict, frames: list, window: Window, ready: Callable[[], None]
+    url: str, token: str | None, prompt: dict, frames: list, window: Window, index: int, ready: Callable[[int], None]
 ) -> StreamStats:
     stats = StreamStats()
     client = SessionClient(url, token, reply_timeout=60.0, max_outage=5.0)
     try:
         await client.open(Opening(prompt, frames[0], time.monotonic()))
-        ready()
+        ready(index)
         i = 1
-        while time.monotonic() < window.closes:
+        while not window.is_closed(time.monotonic()):
             sent = time.monotonic()
             outcome = await client.step(frames[i % len(frames)], sent)
             answered = time.monotonic()
             i += 1
             if outcome.kind in ("result", "dropped"):
-                _account(stats, window, sent, answered, outcome.reply)
+                _account(stats, window, index, sent, answered, outcome.reply)
             else:
                 stats.errors.append(f"{outcome.kind}: {outcome.note}")
     except Exception as exc:  # noqa: BLE001 - reported in the results, the other runs go on
         stats.errors.append(f"{type(exc).__name__}: {exc}")
-        ready()
+        window.retire(index)
+        ready(index)
     finally:
         await client.close()
     return stats
 
 
 def run_ws(
-    url: str, token: str | None, prompt: dict, frames: list, streams: int, warmup: float, seconds: float
-) -> list[StreamStats]:
-    """K WebSocket sessions in one event loop; the window opens `warmup` s after the last session started."""
+    url: str,
+    token: str | None,
+    prompt: dict,
+    frames: list,
+    streams: int,
+    warmup: float,
+    seconds: float,
+    min_steps: int = 5,
+) -> tuple[list[StreamStats], float]:
+    """K WebSocket sessions in one event loop. Returns each stream's figures and the window's length (s)."""
 
     async def main() -> list[StreamStats]:
-        window = Window(float("inf"), float("inf"))
-        started = 0
+        started: set[int] = set()
 
-        def ready() -> None:
-            nonlocal started
-            started += 1
-            if started == streams:
-                _open_window(window, warmup, seconds)
+        def ready(index: int) -> None:
+            started.add(index)
+            if len(started) == streams:
+                window.open(warmup)
 
-        tasks = [asyncio.create_task(_ws_stream(url, token, prompt, frames, window, ready)) for _ in range(streams)]
+        tasks = [asyncio.create_task(_ws_stream(url, token, prompt, frames, window, i, ready)) for i in range(streams)]
         return list(await asyncio.gather(*tasks))
 
-    return asyncio.run(main())
+    window = Window(streams, seconds, min_steps)
+    return asyncio.run(main()), window.length
 
 
 def run_http(
-    url: str, token: str | None, prompt: dict, frames: list, streams: int, warmup: float, seconds: float
-) -> list[StreamStats]:
-    """K HTTP sessions, one thread and one keep-alive connection each."""
-    window = Window(float("inf"), float("inf"))
-    barrier = threading.Barrier(streams, action=lambda: _open_window(window, warmup, seconds))
+    url: str,
+    token: str | None,
+    prompt: dict,
+    frames: list,
+    streams: int,
+    warmup: float,
+    seconds: float,
+    min_steps: int = 5,
+) -> tuple[list[StreamStats], float]:
+    """K HTTP sessions, one thread and one keep-alive connection each; returns as `run_ws`."""
+    window = Window(streams, seconds, min_steps)
+    barrier = threading.Barrier(streams, action=lambda: window.open(warmup))
     results = [StreamStats() for _ in range(streams)]
 
-    def stream(stats: StreamStats) -> None:
+    def stream(index: int) -> None:
+        stats = results[index]
         client = HttpSessionClient(url, token, timeout=60.0)
         try:
             try:
@@ -170,27 +223,23 @@ def run_http(
             finally:
                 barrier.wait(timeout=120)
             i = 1
-            while time.monotonic() < window.closes:
+            while not window.is_closed(time.monotonic()):
                 sent = time.monotonic()
                 reply = client.step(frames[i % len(frames)], sent)
-                _account(stats, window, sent, time.monotonic(), reply)
+                _account(stats, window, index, sent, time.monotonic(), reply)
                 i += 1
         except Exception as exc:  # noqa: BLE001 - reported in the results
             stats.errors.append(f"{type(exc).__name__}: {exc}")
+            window.retire(index)
         finally:
             try:
                 client.close()
             except Exception:  # noqa: BLE001 - the session expires on its own
                 pass
 
-    threads = [threading.Thread(target=stream, args=(s,), daemon=True) for s in results]
+    threads = [threading.Thread(target=stream, args=(i,), daemon=True) for i in range(streams)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    return results
-
-
-def _open_window(window: Window, warmup: float, seconds: float) -> None:
-    window.opens = time.monotonic() + warmup
-    window.closes = window.opens + seconds
+    return results, window.length

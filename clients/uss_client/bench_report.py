@@ -32,7 +32,7 @@ def _pct(values: list[float]) -> dict[str, float | None]:
 def summarise_run(
     transport: str, prompt: str, streams: list[StreamStats], seconds: float, concurrent: int
 ) -> dict[str, Any]:
-    """Pool the streams of every round: `seconds` is the measured time of all rounds, `concurrent` = K."""
+    """Pool the streams of every round: `seconds` is the windows' total length, `concurrent` = K."""
     latencies = [x for s in streams for x in s.latencies_ms]
     timings = [t for s in streams for t in s.timings]
     steps = sum(s.steps for s in streams)
@@ -45,7 +45,7 @@ def summarise_run(
         "transport": transport,
         "prompt": prompt,
         "streams": concurrent,
-        "seconds": seconds,
+        "seconds": round(seconds, 3),
         "steps": steps,
         "fps": round(fps, 3),  # all streams together
         "fps_per_stream": round(fps / concurrent, 3),
@@ -58,12 +58,15 @@ def summarise_run(
     }
 
 
-def summarise_baseline(prompt: str, results: list[dict[str, Any]], seconds: float) -> dict[str, Any]:
+def summarise_baseline(prompt: str, results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Pool the rounds of one prompt type: steps over the windows' total length."""
     steps = sum(r["steps"] for r in results)
+    seconds = sum(r["seconds"] for r in results)
     return {
         "prompt": prompt,
         "steps": steps,
-        "fps": round(steps / seconds, 3),
+        "seconds": round(seconds, 3),
+        "fps": round(steps / seconds, 3) if seconds > 0 else 0.0,
         "latency_ms": _pct([x for r in results for x in r["latencies_ms"]]),
     }
 
@@ -164,9 +167,9 @@ def markdown(report: dict[str, Any]) -> str:
         f"- model: {model.get('file')} (config {model.get('config')}, "
         f"{'UNTRAINED seeded weights' if model.get('untrained') else 'trained weights'}), "
         f"{report['views']} views at {model.get('input_size')} px, server {report['server']}",
-        f"- load: {s['streams']} stream(s), {s['rounds']} x {s['seconds']:g} s measured, each after {s['warmup']:g} s "
-        "warm-up, frames "
-        f"{s['size']} as {'JPEG q' + str(s['jpeg_quality']) if s['jpeg'] else 'raw uint8 RGB'}",
+        f"- load: {s['streams']} stream(s), {s['rounds']} x at least {s['seconds']:g} s and {s['min_steps']} replies "
+        f"per stream measured, each after {s['warmup']:g} s warm-up, frames {s['size']} as "
+        f"{'JPEG q' + str(s['jpeg_quality']) if s['jpeg'] else 'raw uint8 RGB'}",
         "",
         "| prompt | transport | FPS (all streams) | FPS per stream | p50 ms | p90 ms | p99 ms | server total ms "
         "| inference | decode | preprocess | queue | dropped | vs baseline |",
@@ -234,7 +237,7 @@ def plot(report: dict[str, Any], path: Path) -> str | None:
     ax1.set_xticks(x, prompts)
     ax1.set_ylabel(f"steps per second ({report['settings']['streams']} stream(s) together)")
     ax1.set_title("Throughput per prompt type")
-    ax1.legend()
+    ax1.legend(loc="lower right", fontsize=8)
     data = [r["latencies_ms"] or [np.nan] for r in runs]
     ax2.boxplot(data, showfliers=False)
     ax2.set_xticks(np.arange(1, len(runs) + 1), [f"{r['prompt']}\n{r['transport']}" for r in runs], fontsize=8)

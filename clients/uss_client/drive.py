@@ -89,7 +89,7 @@ async def drive(
             timestamp=first.timestamp,
             intrinsics=source.intrinsics,
             poses=source.poses,
-            reply=reply,
+            reply={k: v for k, v in reply.items() if k != P.F_SECRET},  # a record may be shared; the secret not
             told=told,
             rtt_ms=rtt_ms,
         )

@@ -38,7 +38,7 @@ class JpegEncoder:
 
     def __init__(self, quality: int = 85, backend: str = "auto") -> None:
         if not isinstance(quality, int) or isinstance(quality, bool) or not 1 <= quality <= 100:
-            raise ValueError(f"jpeg quality must be an int in 1..100, got {quality!r}")
+            raise ValueError(f"--jpeg-quality must be an int in 1..100, got {quality!r}")
         if backend not in ("auto", "simplejpeg", "pillow"):
             raise ValueError(f"jpeg backend must be 'auto', 'simplejpeg' or 'pillow', got {backend!r}")
         self.quality = quality

@@ -24,6 +24,7 @@ import threading
 from pathlib import Path
 
 import numpy as np
+from websockets.exceptions import WebSocketException
 
 from uss_client import protocol as P
 from uss_client.connection import Backoff, OutageTooLong, SessionClient
@@ -296,8 +297,11 @@ def run_robot(args: argparse.Namespace) -> int:
         except KeyboardInterrupt:
             runlog.event("interrupted", "interrupted: stopping the robot")
             return EXIT_INTERRUPTED
-        except (P.ProtocolError, OutageTooLong, OSError) as exc:
+        except (OSError, WebSocketException) as exc:
             log.debug("run failed", exc_info=True)
+            print(f"uss-robot: error: cannot reach {args.server}: {exc}", file=sys.stderr)
+            return EXIT_LINK
+        except (P.ProtocolError, OutageTooLong) as exc:
             print(f"uss-robot: error: {exc}", file=sys.stderr)
             return EXIT_LINK
         except ValueError as exc:  # a prompt or view count the server's model cannot take
@@ -329,7 +333,7 @@ def run_replay(args: argparse.Namespace) -> int:
     except (RecordError, StopIteration) as exc:
         print(f"uss-robot: error: {exc or 'the record file is empty'}", file=sys.stderr)
         return EXIT_SETUP
-    except (P.ProtocolError, OutageTooLong, OSError) as exc:
+    except (P.ProtocolError, OutageTooLong, OSError, WebSocketException) as exc:
         print(f"uss-robot: error: {exc}", file=sys.stderr)
         return EXIT_LINK
     finally:

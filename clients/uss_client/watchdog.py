@@ -87,8 +87,7 @@ class Watchdog:
                 return None
             self._pending = command
             self._valid_until = captured + self.deadline
-            self._stop_reason = None
-            self._cv.notify()
+            self._cv.notify()  # a stop asked for before (link down) is still sent first: see check()
         return command
 
     def link_down(self, why: str) -> None:
@@ -132,10 +131,10 @@ class Watchdog:
             valid_until = self._valid_until
         now = self.clock()
         last_fresh = None if math.isinf(valid_until) else valid_until
+        if reason is not None:  # link down or a stale reply: stop even if at rest, even if a command came since
+            self._send_stop(reason, last_fresh)
         if command is not None and now <= valid_until:
             self._send(command)
-        elif reason is not None:  # link down or a stale reply: stop even if already at rest
-            self._send_stop(reason, last_fresh)
         elif self._moving and now > valid_until:
             self._send_stop("deadline", last_fresh)
 
