@@ -94,6 +94,18 @@ def test_another_seed_gives_other_weights(straight, sim_data, tmp_path):
     assert not torch.equal(_state(out)["representation.proj.weight"], _state(straight)["representation.proj.weight"])
 
 
+def test_init_keeps_the_architecture_and_takes_a_new_lr(straight, sim_data, tmp_path, capsys):
+    out = tmp_path / "d.pt"
+    base = ["--data", str(sim_data), "--init", str(straight), "--steps", "2", "--no-progress", "--loss-steps", "2"]
+    assert main([*base, "--out", str(out), "--lr", "1e-4", "--stop-after", "1"]) == 0
+    ckpt = load_training_checkpoint(out)
+    assert ckpt.config.lr == 1e-4 and ckpt.config.memory_length == 2 and ckpt.meta["init"] == "a.pt"
+    assert main([*base, "--out", str(tmp_path / "e.pt"), "--memory-length", "0"]) == 2
+    assert "--init: --memory-length cannot change the architecture" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "e.pt"), "--data-weight", "1", "--data-weight", "1"]) == 2
+    assert "--data-weight: expected one per --data (1), got 2" in capsys.readouterr().err
+
+
 def test_errors_name_the_argument(straight, sim_data, tmp_path, capsys):
     base = ["--data", str(sim_data), *FAST]
     assert main([*base, "--out", str(straight), "--steps", "4"]) == 2

@@ -155,3 +155,25 @@ def test_dagger_episodes_are_relabelled_by_the_teacher(tmp_path):
     poses = np.load(tmp_path / "dt_000011.npz")["robot_pose"]
     np.testing.assert_allclose(poses, poses[:1].repeat(len(poses), 0), atol=1e-6)  # it stood still
     assert np.abs(ep["waypoints"]).max() > 0.1  # while the teacher's plan moves
+
+
+def test_folder_weights_share_the_draws_between_folders(sim_data, tmp_path):
+    """With weights [0, 1] every window comes from the second folder (e.g. only DAgger rollouts)."""
+    from uss_sim.policies import StillPolicy
+    from uss_sim.sim_robot import SimRobot
+
+    robot = SimRobot(views=3, image_size=128, max_steps=8)
+    try:
+        collect(robot, StillPolicy(), tmp_path / "dagger", "dt", [21], ("text",), progress=False)
+    finally:
+        robot.close()
+    store = D.EpisodeStore([sim_data, tmp_path / "dagger"], tmp_path / "cache")
+    dagger_frames = torch.from_numpy(np.asarray(store.episode(2)["frames"][0])).permute(0, 3, 1, 2).float()
+    sampler = D.WindowSampler(store, CFG, loss_steps=2, folder_weights=[0.0, 1.0])
+    for step in range(4):
+        first = sampler.sample(0, step, "box").images[0, 0]  # [v, 3, h, w] of the window's prompt frame
+        torch.testing.assert_close(first, dagger_frames / 127.5 - 1.0)
+    with pytest.raises(ValueError, match="folder_weights: expected 2 weights"):
+        D.WindowSampler(store, CFG, loss_steps=2, folder_weights=[1.0])
+    with pytest.raises(ValueError, match="folder_weights"):
+        D.WindowSampler(store, CFG, loss_steps=2, folder_weights=[0.0, 0.0])

@@ -109,7 +109,7 @@ class EpisodeStore:
                 cache = self.cache_dir / f"{stamp}.npy"  # folder and mtime: a rewritten file gets a new cache
                 if not cache.is_file():
                     cache.parent.mkdir(parents=True, exist_ok=True)
-                    tmp = cache.with_suffix(".tmp.npy")
+                    tmp = cache.with_suffix(f".{os.getpid()}.tmp.npy")  # runs sharing a cache write apart
                     np.save(tmp, data["frames"])
                     os.replace(tmp, cache)  # atomic: a killed run never leaves a short cache file
             small["meta"] = json.loads(str(small["meta"]))
@@ -145,7 +145,9 @@ class WindowSampler:
     """Draws training windows (`WindowBatch`) from an `EpisodeStore`, one prompt type per batch."""
 
     def __init__(self, store: EpisodeStore, cfg: USSConfig, loss_steps: int = 4, batch_size: int = 1,
-                 tokenizer: ClipTokenizer | None = None):  # fmt: skip
+                 tokenizer: ClipTokenizer | None = None, folder_weights: list[float] | None = None):  # fmt: skip
+        """folder_weights: share of the draws given to each dataset folder (in the store's order), e.g. [1, 1]
+        for half original data and half DAgger rollouts; None draws every window with equal probability."""
         if loss_steps < 1:
             raise ValueError(f"loss_steps: expected >= 1, got {loss_steps}")
         if batch_size < 1:
@@ -158,6 +160,19 @@ class WindowSampler:
             raise ValueError(f"data: no episode has {loss_steps} frames (loss_steps); episodes hold "
                              f"{[r.steps for r in store.records]} frames")  # fmt: skip
         self._cumulative = np.cumsum(starts)  # [episodes]
+        self._folders = None
+        if folder_weights is not None:
+            folders = list(dict.fromkeys(r.path.parent for r in store.records))  # in the store's order
+            bad = any(not w >= 0 for w in folder_weights) or not sum(folder_weights)
+            if len(folder_weights) != len(folders) or bad:
+                raise ValueError(f"folder_weights: expected {len(folders)} weights >= 0 (one per data folder, not "
+                                 f"all 0), got {folder_weights}")  # fmt: skip
+            # Per folder: its episodes' indices and the cumulative window counts within it.
+            self._folders = []
+            for folder in folders:
+                idx = np.array([i for i, r in enumerate(store.records) if r.path.parent == folder])
+                self._folders.append((idx, np.cumsum(np.asarray(starts)[idx])))
+            self._folder_p = np.asarray(folder_weights, dtype=np.float64) / sum(folder_weights)
 
     @property
     def windows(self) -> int:
@@ -169,12 +184,17 @@ class WindowSampler:
         if prompt_type not in PROMPT_TYPES:
             raise ValueError(f"prompt_type: expected one of {PROMPT_TYPES}, got {prompt_type!r}")
         rng = np.random.default_rng([seed, step, 0x57E9])
-        picks = rng.integers(0, self.windows, size=self.batch_size)
         items = []
-        for flat in picks:
-            i = int(np.searchsorted(self._cumulative, flat, side="right"))
-            j = int(flat - (self._cumulative[i - 1] if i else 0))
-            items.append(self.window(i, j, prompt_type))
+        if self._folders is None:
+            for flat in rng.integers(0, self.windows, size=self.batch_size):
+                i = int(np.searchsorted(self._cumulative, flat, side="right"))
+                items.append(self.window(i, int(flat - (self._cumulative[i - 1] if i else 0)), prompt_type))
+            return collate(items, prompt_type)
+        for folder in rng.choice(len(self._folders), size=self.batch_size, p=self._folder_p):
+            idx, cumulative = self._folders[folder]
+            flat = rng.integers(0, cumulative[-1])
+            k = int(np.searchsorted(cumulative, flat, side="right"))
+            items.append(self.window(int(idx[k]), int(flat - (cumulative[k - 1] if k else 0)), prompt_type))
         return collate(items, prompt_type)
 
     def window(self, episode: int, j: int, prompt_type: str) -> dict[str, torch.Tensor]:

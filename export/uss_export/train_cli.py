@@ -35,7 +35,7 @@ from .model import USS
 from .training import apply_freezing, build_optimizer, cosine_schedule, train_step
 
 # Arguments that fix the run: a resumed run must repeat them, or its schedule and data would silently change.
-_RECIPE_KEYS = ("seed", "steps", "loss_steps", "batch_size", "warmup", "prompts", "splits", "data")
+_RECIPE_KEYS = ("seed", "steps", "loss_steps", "batch_size", "warmup", "prompts", "splits", "data", "data_weights")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,6 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default="tiny", help="model config name (uss_serve.model_config.CONFIGS)")
     p.add_argument("--data", action="append", required=True, type=Path,
                    help="uss-sim-data folder (repeat for several, e.g. the DAgger round's)")
+    p.add_argument("--data-weight", action="append", type=float, default=None,
+                   help="share of the draws per --data folder, in order (default: every window equally likely)")
     p.add_argument("--out", required=True, type=Path, help="checkpoint to write, e.g. runs/main/uss.pt")
     p.add_argument("--epochs", type=float, default=None,
                    help="passes over the data, one pass = each frame a loss step once on average "
@@ -120,7 +122,7 @@ def _recipe(args: argparse.Namespace, steps: int, warmup: int, prompts: tuple[st
             splits: tuple[str, ...] | None) -> dict:  # fmt: skip
     return {"seed": args.seed, "steps": steps, "loss_steps": args.loss_steps, "batch_size": args.batch_size,
             "warmup": warmup, "prompts": list(prompts), "splits": None if splits is None else list(splits),
-            "data": [str(d.resolve()) for d in args.data]}  # fmt: skip
+            "data": [str(d.resolve()) for d in args.data], "data_weights": args.data_weight}  # fmt: skip
 
 
 def _parse_list(value: str, allowed: tuple[str, ...] | None, name: str) -> tuple[str, ...]:
@@ -151,13 +153,22 @@ def run(args: argparse.Namespace) -> Path:
     if resumed is not None:
         cfg = resumed.config
     elif init is not None:
-        cfg = init.config
+        # The architecture is the initial weights'; only the optimisation may change (e.g. a lower lr).
+        fixed = {"--trainable-blocks": args.trainable_blocks, "--memory-length": args.memory_length,
+                 "--no-world-model": args.no_world_model or None}  # fmt: skip
+        given = [k for k, v in fixed.items() if v is not None]
+        if given:
+            raise ValueError(f"--init: {', '.join(given)} cannot change the architecture of {args.init}")
+        cfg = init.config.replace(**{k: v for k, v in (("lr", args.lr), ("backbone_lr_mult", args.backbone_lr_mult))
+                                     if v is not None})  # fmt: skip
     else:
         cfg = model_config(args)
 
     cache = args.cache or (args.data[0] / "cache")
     store = EpisodeStore(args.data, cache, splits)
-    sampler = WindowSampler(store, cfg, args.loss_steps, args.batch_size)
+    if args.data_weight is not None and len(args.data_weight) != len(args.data):
+        raise ValueError(f"--data-weight: expected one per --data ({len(args.data)}), got {len(args.data_weight)}")
+    sampler = WindowSampler(store, cfg, args.loss_steps, args.batch_size, folder_weights=args.data_weight)
     epochs = args.epochs if args.epochs is not None else cfg.epochs
     steps = args.steps or max(1, math.ceil(epochs * sampler.windows / args.loss_steps / args.batch_size))
     if steps < 2:
