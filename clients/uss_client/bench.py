@@ -25,6 +25,7 @@ from uss_client import protocol as P
 from uss_client.bench_baseline import Baseline, BaselineUnavailable, cpu_count, find_model
 from uss_client.bench_load import bench_prompt, encode_sets, run_http, run_ws, synthetic_frames
 from uss_client.bench_report import goals, machine, markdown, ratios, summarise_baseline, summarise_run, write_outputs
+from uss_client.cli_format import HelpFormatter
 from uss_client.connection import stream_url
 from uss_client.http_client import HttpSessionClient, http_base
 from uss_client.jpeg import JpegEncoder, JpegUnavailable
@@ -38,12 +39,13 @@ def build_parser() -> argparse.ArgumentParser:
         description="Measure uss-serve: FPS per prompt type over HTTP and WebSocket for K concurrent robot "
         "sessions, client-side latency percentiles, the server's phase breakdown, dropped frames, and the "
         "same model in-process as the baseline.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--server", required=True, help="http://HOST:PORT (or ws://) of a running uss-serve")
-    p.add_argument("--token", default=os.environ.get(TOKEN_ENV), help=f"bearer token (default: ${TOKEN_ENV})")
+    # The environment's token is read after parsing, never as the default: --help would print it.
+    p.add_argument("--token", default=None, help=f"bearer token (default: ${TOKEN_ENV})")
     p.add_argument("--prompt", default="all", choices=(*P.PROMPT_TYPES, "all"), help="prompt type(s) to measure")
-    p.add_argument("--transport", default="both", choices=("http", "ws", "both"))
+    p.add_argument("--transport", default="both", choices=("http", "ws", "both"), help="transport(s) to measure")
     p.add_argument("--streams", type=int, default=1, help="concurrent robot sessions (K)")
     p.add_argument("--seconds", type=float, default=10.0, help="measured seconds (at least) per run")
     p.add_argument("--warmup", type=float, default=2.0, help="seconds stepped before each window opens")
@@ -259,6 +261,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.token = args.token or os.environ.get(TOKEN_ENV)
     args.argv = argv
     try:
         report = run(args)

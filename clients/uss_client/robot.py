@@ -27,6 +27,7 @@ import numpy as np
 from websockets.exceptions import WebSocketException
 
 from uss_client import protocol as P
+from uss_client.cli_format import HelpFormatter
 from uss_client.connection import Backoff, OutageTooLong, SessionClient
 from uss_client.controllers import CommandLimits, Controller, LogController, UnitreeController
 from uss_client.drive import DriveLimits, drive, replay
@@ -48,10 +49,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Robot client for uss-serve: streams camera frames, executes the returned velocity "
         "commands behind a watchdog, reconnects and resumes its session. Robot frame: +x forward, +y left, "
         "+yaw counter-clockwise; m/s and rad/s.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--server", required=True, help="ws://HOST:PORT of the uss-serve (wss:// with TLS)")
-    p.add_argument("--token", default=os.environ.get(TOKEN_ENV), help=f"bearer token (default: ${TOKEN_ENV})")
+    # The environment's token is read after parsing, never as the default: --help would print it.
+    p.add_argument("--token", default=None, help=f"bearer token (default: ${TOKEN_ENV})")
 
     src = p.add_argument_group("frames")
     src.add_argument("--source", choices=("realsense", "video", "images", "sim"), help="where frames come from")
@@ -353,6 +355,7 @@ def run_replay(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.token = args.token or os.environ.get(TOKEN_ENV)
     logging.basicConfig(level=args.log_level.upper(), format="uss-robot: %(levelname)s %(message)s")
     if threading.current_thread() is not threading.main_thread():  # embedded (tests): leave signals alone
         return run_replay(args) if args.replay is not None else run_robot(args)
