@@ -235,7 +235,8 @@ def test_stream_url_and_backoff():
 def test_record_round_trip_and_truncated_tail(tmp_path):
     path = tmp_path / "run.ussrec"
     frame = _smooth(1)
-    with Recorder(path, {"type": "metadata", "views": 1}, "raw uint8 RGB") as rec:
+    with Recorder(path) as rec:
+        rec.header({"type": "metadata", "views": 1}, "raw uint8 RGB")
         rec.write("start", prompt=P.box_prompt(1, 2, 3, 4), frames=[frame], timestamp=1.5, reply=None)
         rec.write("step", frames=[b"\xff\xd8jpeg"], timestamp=1.6, seq=1, reply={"type": "result"})
     records = list(read_records(path))
@@ -249,6 +250,8 @@ def test_record_round_trip_and_truncated_tail(tmp_path):
     assert [r["record"] for r in read_records(path)] == ["header", "start"]
     with pytest.raises(RecordError, match="record 2 is cut short"):
         list(read_records(path, strict=True))
+    with pytest.raises(ValueError, match="--record: cannot write"):
+        Recorder(tmp_path / "no-such-folder" / "run.ussrec")
     path.write_bytes(b"PK\x03\x04" + data[len(MAGIC) :])
     with pytest.raises(RecordError, match="is not a uss-robot record"):
         list(read_records(path))

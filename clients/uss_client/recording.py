@@ -48,10 +48,16 @@ class RecordError(ValueError):
 class Recorder:
     """Appends records to a file; flushes each so a crash loses at most the record being written."""
 
-    def __init__(self, path: Path | str, metadata: dict[str, Any], encoding: str) -> None:
+    def __init__(self, path: Path | str) -> None:
         self.path = Path(path)
-        self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 - closed by close()
+        try:
+            self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 - closed by close()
+        except OSError as exc:
+            raise ValueError(f"--record: cannot write {str(self.path)!r}: {exc.strerror or exc}") from None
         self._file.write(MAGIC)
+
+    def header(self, metadata: dict[str, Any], encoding: str) -> None:
+        """The first record: the server's metadata and how frames were sent."""
         self.write(
             "header",
             format=1,

@@ -248,6 +248,7 @@ def run_robot(args: argparse.Namespace) -> int:
             limits = CommandLimits(args.max_forward, args.max_backward, args.max_lateral, args.max_yaw_rate)
             source = open_source(args, rig)
             controller = open_controller(args, rig)
+            recorder = Recorder(args.record) if args.record is not None else None
         except (ValueError, RuntimeError, JpegUnavailable) as exc:
             print(f"uss-robot: error: {exc}", file=sys.stderr)
             return EXIT_SETUP
@@ -278,10 +279,9 @@ def run_robot(args: argparse.Namespace) -> int:
         )
 
         async def go() -> dict:
-            nonlocal recorder
             await client.connect()
-            if args.record is not None:
-                recorder = Recorder(args.record, client.metadata, encoder.description)
+            if recorder is not None:
+                recorder.header(client.metadata, encoder.description)
             return await drive(
                 client,
                 source,
@@ -299,12 +299,12 @@ def run_robot(args: argparse.Namespace) -> int:
         except KeyboardInterrupt:
             runlog.event("interrupted", "interrupted: stopping the robot")
             return EXIT_INTERRUPTED
+        except (P.ProtocolError, OutageTooLong) as exc:  # OutageTooLong is an OSError: first
+            print(f"uss-robot: error: {exc}", file=sys.stderr)
+            return EXIT_LINK
         except (OSError, WebSocketException) as exc:
             log.debug("run failed", exc_info=True)
             print(f"uss-robot: error: cannot reach {args.server}: {exc}", file=sys.stderr)
-            return EXIT_LINK
-        except (P.ProtocolError, OutageTooLong) as exc:
-            print(f"uss-robot: error: {exc}", file=sys.stderr)
             return EXIT_LINK
         except ValueError as exc:  # a prompt or view count the server's model cannot take
             print(f"uss-robot: error: {exc}", file=sys.stderr)
