@@ -11,7 +11,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         return
     skip = pytest.mark.skip(reason="benchmark: run with `pytest -m bench`")
     for item in items:
-        if "bench" in item.keywords:
+        if item.get_closest_marker("bench") is not None:
             item.add_marker(skip)
 
 

@@ -73,18 +73,20 @@ def model_config(path: Path) -> USSConfig:
 class ServerProcess:
     """`uss-serve` on 127.0.0.1 and a free port; started, waited for until ready, stopped."""
 
-    def __init__(self, *args: str, model: Path | None = None, threads: int = 1) -> None:
+    def __init__(self, *args: str, model: Path | None = None, threads: int = 1, env: dict | None = None) -> None:
         exe = shutil.which("uss-serve")
         cmd = [exe] if exe else [sys.executable, "-m", "uss_serve.cli"]
         self.cmd = [*cmd, "--model", str(model or model_file()), "--port", "0", "--threads", str(threads), *args]
         self.lines: list[str] = []
         self.proc: subprocess.Popen | None = None
+        self.extra_env = env or {}
         self.host = "127.0.0.1"
         self.port = 0
 
     def __enter__(self) -> ServerProcess:
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         env.pop("USS_SERVE_TOKEN", None)
+        env.update(self.extra_env)
         self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
         ready = threading.Event()
 

@@ -2,6 +2,7 @@
 WebSocket (the connection stays open) and HTTP (4xx); no traceback or server path reaches a client; auth."""
 
 import io
+import os
 import shutil
 import subprocess
 import sys
@@ -252,6 +253,16 @@ def test_token_auth():
             assert ok.metadata["type"] == P.METADATA and ok.metadata["auth"] is True
 
 
+def test_token_from_the_environment_is_enforced_and_never_printed():
+    token = "env-token-1234"
+    assert token not in subprocess.run([*_cmd(), "--help"], capture_output=True, text=True, timeout=120,
+                                       env={**os.environ, "USS_SERVE_TOKEN": token}).stdout
+    with ServerProcess(env={"USS_SERVE_TOKEN": token}) as srv, httpx.Client(base_url=srv.http, timeout=60) as client:
+        assert token not in "\n".join(srv.lines)
+        assert client.get(P.HTTP_MODEL).status_code == 401
+        assert client.get(P.HTTP_MODEL, headers={"authorization": f"Bearer {token}"}).status_code == 200
+
+
 def test_codec_errors_reach_the_client_readably(server):
     """A float64 frame is refused with the dtype named, not re-quantised."""
     frame = codec.unpackb(codec.packb({"f": np.zeros((4, 4, 3))}))["f"]
@@ -264,10 +275,13 @@ def test_codec_errors_reach_the_client_readably(server):
         )
 
 
-def _cli(*args: str) -> subprocess.CompletedProcess:
+def _cmd() -> list[str]:
     exe = shutil.which("uss-serve")
-    cmd = [exe] if exe else [sys.executable, "-m", "uss_serve.cli"]
-    return subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=120)
+    return [exe] if exe else [sys.executable, "-m", "uss_serve.cli"]
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*_cmd(), *args], capture_output=True, text=True, timeout=120)
 
 
 def test_cli_help_explains_every_flag():

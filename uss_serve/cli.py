@@ -61,8 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--token",
-        default=os.environ.get(TOKEN_ENV),
-        help=f"bearer token every HTTP and WebSocket request must carry (default: ${TOKEN_ENV})",
+        default=argparse.SUPPRESS,  # read from the environment after parsing, so --help never prints it
+        help=f"bearer token every HTTP and WebSocket request must carry (default: ${TOKEN_ENV}, else none)",
     )
     p.add_argument("--ssl-certfile", type=Path, default=None, help="TLS certificate (PEM); serve https/wss")
     p.add_argument("--ssl-keyfile", type=Path, default=None, help="TLS private key (PEM), with --ssl-certfile")
@@ -108,7 +108,7 @@ def _settings(args: argparse.Namespace) -> Settings:
         threads=args.threads,
         max_sessions=args.max_sessions,
         session_idle_timeout=args.session_idle_timeout,
-        token=args.token,
+        token=getattr(args, "token", None) or os.environ.get(TOKEN_ENV),
         ssl_certfile=args.ssl_certfile,
         ssl_keyfile=args.ssl_keyfile,
         max_payload_bytes=args.max_payload_bytes,
@@ -119,7 +119,9 @@ def _settings(args: argparse.Namespace) -> Settings:
 
 def _bind(host: str, port: int) -> socket.socket:
     family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
-    sock = socket.socket(family, socket.SOCK_STREAM)
+    # IPPROTO_TCP explicitly: asyncio sets TCP_NODELAY on accepted connections only for sockets it can see are
+    # TCP; without it every kept-alive HTTP reply waited ~40 ms on Nagle plus the client's delayed ACK.
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.bind((host, port))
     sock.set_inheritable(True)
