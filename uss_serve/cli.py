@@ -17,8 +17,6 @@ from uss_serve.app import create_app
 from uss_serve.engine import Engine, ModelError
 from uss_serve.settings import DEFAULT_MODEL, Settings, VelocityLimits
 
-TOKEN_ENV = "USS_SERVE_TOKEN"  # a token in the environment stays out of `ps` listings
-
 
 def build_parser() -> argparse.ArgumentParser:
     d, v = Settings(), VelocityLimits()
@@ -62,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--token",
         default=argparse.SUPPRESS,  # read from the environment after parsing, so --help never prints it
-        help=f"bearer token every HTTP and WebSocket request must carry (default: ${TOKEN_ENV}, else none)",
+        help=f"bearer token every HTTP and WebSocket request must carry (default: ${P.TOKEN_ENV}, else none)",
     )
     p.add_argument("--ssl-certfile", type=Path, default=None, help="TLS certificate (PEM); serve https/wss")
     p.add_argument("--ssl-keyfile", type=Path, default=None, help="TLS private key (PEM), with --ssl-certfile")
@@ -108,7 +106,7 @@ def _settings(args: argparse.Namespace) -> Settings:
         threads=args.threads,
         max_sessions=args.max_sessions,
         session_idle_timeout=args.session_idle_timeout,
-        token=getattr(args, "token", None) or os.environ.get(TOKEN_ENV),
+        token=getattr(args, "token", None) or os.environ.get(P.TOKEN_ENV),
         ssl_certfile=args.ssl_certfile,
         ssl_keyfile=args.ssl_keyfile,
         max_payload_bytes=args.max_payload_bytes,

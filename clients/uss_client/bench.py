@@ -30,8 +30,6 @@ from uss_client.connection import stream_url
 from uss_client.http_client import HttpSessionClient, http_base
 from uss_client.jpeg import JpegEncoder, JpegUnavailable
 
-TOKEN_ENV = "USS_SERVE_TOKEN"
-
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -43,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--server", required=True, help="http://HOST:PORT (or ws://) of a running uss-serve")
     # The environment's token is read after parsing, never as the default: --help would print it.
-    p.add_argument("--token", default=None, help=f"bearer token (default: ${TOKEN_ENV})")
+    p.add_argument("--token", default=None, help=f"bearer token (default: ${P.TOKEN_ENV})")
     p.add_argument("--prompt", default="all", choices=(*P.PROMPT_TYPES, "all"), help="prompt type(s) to measure")
     p.add_argument("--transport", default="both", choices=("http", "ws", "both"), help="transport(s) to measure")
     p.add_argument("--streams", type=int, default=1, help="concurrent robot sessions (K)")
@@ -261,7 +259,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    args.token = args.token or os.environ.get(TOKEN_ENV)
+    args.token = args.token or os.environ.get(P.TOKEN_ENV)
     args.argv = argv
     try:
         report = run(args)

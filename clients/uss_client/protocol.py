@@ -57,6 +57,7 @@ PROMPT_TYPES = ("text", "point", "box", "mask")
 # --- HTTP -------------------------------------------------------------------------------------------------
 # Routes (bodies are the messages above, msgpack or JSON; see docs/PROTOCOL.md).
 WS_PATH = "/v1/stream"
+TOKEN_ENV = "USS_SERVE_TOKEN"  # where server and clients read the bearer token: it stays out of `ps` listings
 HTTP_SESSIONS = "/v1/sessions"  # POST start -> session
 HTTP_MODEL = "/v1/model"  # GET metadata
 SECRET_HEADER = "x-uss-session-secret"  # HTTP calls on a session carry its secret in this header

@@ -38,7 +38,6 @@ from uss_client.runlog import RunLog
 from uss_client.sources import FrameSource, ImageFolderSource, RealSenseSource, VideoSource
 from uss_client.watchdog import Watchdog
 
-TOKEN_ENV = "USS_SERVE_TOKEN"
 EXIT_OK, EXIT_MISMATCH, EXIT_SETUP, EXIT_LINK, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 
@@ -53,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--server", required=True, help="ws://HOST:PORT of the uss-serve (wss:// with TLS)")
     # The environment's token is read after parsing, never as the default: --help would print it.
-    p.add_argument("--token", default=None, help=f"bearer token (default: ${TOKEN_ENV})")
+    p.add_argument("--token", default=None, help=f"bearer token (default: ${P.TOKEN_ENV})")
 
     src = p.add_argument_group("frames")
     src.add_argument("--source", choices=("realsense", "video", "images", "sim"), help="where frames come from")
@@ -355,7 +354,7 @@ def run_replay(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    args.token = args.token or os.environ.get(TOKEN_ENV)
+    args.token = args.token or os.environ.get(P.TOKEN_ENV)
     logging.basicConfig(level=args.log_level.upper(), format="uss-robot: %(levelname)s %(message)s")
     if threading.current_thread() is not threading.main_thread():  # embedded (tests): leave signals alone
         return run_replay(args) if args.replay is not None else run_robot(args)
