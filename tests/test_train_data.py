@@ -116,6 +116,18 @@ def test_batch_of_unequal_windows_keeps_the_prompt_frame():
             "box": torch.zeros(4), "intrinsics": torch.zeros(3, 4), "poses": torch.zeros(3, 7), "context_frames": 3}
     batch = D.collate([short, long], "box")
     assert batch.images[1, :, 0].tolist() == [0.0, 3.0, 4.0] and batch.context_frames == 1
+    no_context = {**short, "images": torch.zeros(2, 1), "waypoints": torch.zeros(2, 1), "visibility": torch.zeros(2, 1),
+                  "context_frames": 0}  # fmt: skip
+    with pytest.raises(ValueError, match="collate: a window without context"):
+        D.collate([no_context, long], "box")
+
+
+def test_batches_draw_no_context_free_window(store):
+    """memory 0 and 2 loss steps: windows are [0, j, j+1]; j = 0 would be [0, 1] and is moved to j = 1."""
+    sampler = D.WindowSampler(store, CFG.replace(memory_length=0), loss_steps=2, batch_size=3)
+    for step in range(8):
+        batch = sampler.sample(1, step, "point")
+        assert batch.images.shape[1] == 3 and batch.context_frames == 1
 
 
 def test_bad_inputs_name_the_argument(store, sim_data, tmp_path):

@@ -188,14 +188,23 @@ class WindowSampler:
         if self._folders is None:
             for flat in rng.integers(0, self.windows, size=self.batch_size):
                 i = int(np.searchsorted(self._cumulative, flat, side="right"))
-                items.append(self.window(i, int(flat - (self._cumulative[i - 1] if i else 0)), prompt_type))
+                items.append(self.window(i, self._batchable(i, int(flat - (self._cumulative[i - 1] if i else 0))),
+                                         prompt_type))  # fmt: skip
             return collate(items, prompt_type)
         for folder in rng.choice(len(self._folders), size=self.batch_size, p=self._folder_p):
             idx, cumulative = self._folders[folder]
             flat = rng.integers(0, cumulative[-1])
             k = int(np.searchsorted(cumulative, flat, side="right"))
-            items.append(self.window(int(idx[k]), int(flat - (cumulative[k - 1] if k else 0)), prompt_type))
+            j = self._batchable(int(idx[k]), int(flat - (cumulative[k - 1] if k else 0)))
+            items.append(self.window(int(idx[k]), j, prompt_type))
         return collate(items, prompt_type)
+
+    def _batchable(self, episode: int, j: int) -> int:
+        """In a batch of several windows, j = 0 (frame 0 a loss step, no context) becomes j = 1: every window
+        then has frame 0 as context, so `collate` can align them by cutting context only."""
+        if self.batch_size > 1 and j == 0 and self.store.records[episode].steps > self.loss_steps:
+            return 1
+        return j
 
     def window(self, episode: int, j: int, prompt_type: str) -> dict[str, torch.Tensor]:
         """One window of `episode` with loss steps j .. j+n-1, as unbatched tensors."""
@@ -250,6 +259,9 @@ def collate(items: list[dict], prompt_type: str) -> WindowBatch:
     """Stack unbatched windows into one batch (loss steps are equal; context may differ, see below)."""
     frames = min(x["images"].shape[0] for x in items)
     if any(x["images"].shape[0] != frames for x in items):
+        if min(x["context_frames"] for x in items) == 0:
+            raise ValueError("collate: a window without context (frame 0 as a loss step) cannot share a batch with "
+                             "longer windows; draw j >= 1 for batches (WindowSampler does)")  # fmt: skip
         # Windows near an episode's start are shorter. Cut the others' oldest context frames (never frame 0,
         # the prompt frame) so the batch is rectangular; those windows then see a shorter memory.
         cut = []
