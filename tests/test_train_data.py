@@ -180,7 +180,7 @@ def test_folder_weights_share_the_draws_between_folders(sim_data, tmp_path):
     finally:
         robot.close()
     store = D.EpisodeStore([sim_data, tmp_path / "dagger"], tmp_path / "cache")
-    dagger_frames = torch.from_numpy(np.asarray(store.episode(2)["frames"][0])).permute(0, 3, 1, 2).float()
+    dagger_frames = torch.from_numpy(np.array(store.episode(2)["frames"][0])).permute(0, 3, 1, 2).float()
     sampler = D.WindowSampler(store, CFG, loss_steps=2, folder_weights=[0.0, 1.0])
     for step in range(4):
         first = sampler.sample(0, step, "box").images[0, 0]  # [v, 3, h, w] of the window's prompt frame
