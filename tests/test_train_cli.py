@@ -106,6 +106,18 @@ def test_init_keeps_the_architecture_and_takes_a_new_lr(straight, sim_data, tmp_
     assert "--data-weight: expected one per --data (1), got 2" in capsys.readouterr().err
 
 
+def test_probe_measures_fit_and_input_dependence(sim_data, tmp_path):
+    out = tmp_path / "p.pt"
+    assert main(["--data", str(sim_data), "--out", str(out), "--steps", "2", "--save-every", "1",
+                 "--probe-windows", "3", *FAST]) == 0  # fmt: skip
+    rows = [json.loads(x) for x in out.with_suffix(".probe.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2]
+    for r in rows:
+        assert set(r) == {"step", "l1", "l1_median", "pred_std", "label_std"}
+        assert all(np.isfinite(v) and v >= 0 for v in r.values())
+    assert rows[0]["l1_median"] == rows[1]["l1_median"]  # the same fixed windows at every checkpoint
+
+
 def test_errors_name_the_argument(straight, sim_data, tmp_path, capsys):
     base = ["--data", str(sim_data), *FAST]
     assert main([*base, "--out", str(straight), "--steps", "4"]) == 2

@@ -32,9 +32,10 @@ from .checkpoints import TrainingCheckpoint, load_training_checkpoint, save_trai
 from .curves import plot_curves
 from .data import EpisodeStore, WindowSampler
 from .model import USS
-from .training import apply_freezing, build_optimizer, cosine_schedule, train_step
+from .training import apply_freezing, build_optimizer, cosine_schedule, train_step, window_loss
 
 # Arguments that fix the run: a resumed run must repeat them, or its schedule and data would silently change.
+_PROBE_SEED = 0x9B0BE  # fixed probe windows, the same for every run and seed
 _RECIPE_KEYS = ("seed", "steps", "loss_steps", "batch_size", "warmup", "prompts", "splits", "data", "data_weights")
 
 
@@ -70,6 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stop-after", type=int, default=None,
                    help="stop (checkpointed) after N steps of this invocation; --resume continues the same schedule")
     p.add_argument("--save-every", type=int, default=200, help="checkpoint every N steps (and at the end)")
+    p.add_argument("--probe-windows", type=int, default=0,
+                   help="windows of the input-dependence probe run at every checkpoint (0 = off; see probe())")
     p.add_argument("--cache", type=Path, default=None, help="uncompressed frame cache (default: DATA/cache)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core box)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -99,8 +102,35 @@ def model_config(args: argparse.Namespace) -> USSConfig:
 
 
 def side_paths(out: Path) -> tuple[Path, Path]:
-    """(history .jsonl, curves .png) written beside the checkpoint."""
+    """(history .jsonl, curves .png) written beside the checkpoint; the probe writes CKPT.probe.jsonl."""
     return out.with_suffix(".history.jsonl"), out.with_suffix(".curves.png")
+
+
+def probe(model: USS, sampler: WindowSampler, windows: int, prompts: tuple[str, ...]) -> dict[str, float]:
+    """Fit and input-dependence of the plan on `windows` fixed windows (last loss step of each, no grad).
+
+    l1: the waypoint loss; l1_median: the same loss of the best constant plan (the labels' median), so a model
+    that has not learnt to read its input sits at l1 >= l1_median; pred_std / label_std: spread of the last
+    waypoint across the windows, metres. pred_std near 0 while label_std is not means the plan ignores the
+    images and the prompt (the collapse a batch-1 run from scratch falls into).
+    """
+    plans: list[torch.Tensor] = []
+    hook = model.waypoint_head.register_forward_hook(lambda _m, _i, out: plans.append(out.detach()))
+    preds, labels = [], []
+    try:
+        with torch.no_grad():
+            for k in range(windows):
+                batch = sampler.sample(_PROBE_SEED, k, prompts[k % len(prompts)])
+                plans.clear()
+                window_loss(model, batch)
+                preds.append(plans[-1][0])  # [m, 2] the plan at the window's last loss step
+                labels.append(batch.waypoints[0, -1])
+    finally:
+        hook.remove()
+    pred, label = torch.stack(preds), torch.stack(labels)  # [k, m, 2] metres
+    median = label.median(dim=0).values
+    return {"l1": float((pred - label).abs().mean()), "l1_median": float((median - label).abs().mean()),
+            "pred_std": float(pred[:, -1].std(dim=0).norm()), "label_std": float(label[:, -1].std(dim=0).norm())}
 
 
 def read_history(path: Path, upto: int) -> list[dict]:
@@ -216,6 +246,10 @@ def run(args: argparse.Namespace) -> Path:
     history = read_history(history_path, start)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     history_path.write_text("".join(json.dumps(h) + "\n" for h in history))
+    probe_path = args.out.with_suffix(".probe.jsonl")
+    if probe_path.is_file():  # as the history: a resumed run drops what was probed after its checkpoint
+        kept = read_history(probe_path, start + 1)
+        probe_path.write_text("".join(json.dumps(r) + "\n" for r in kept))
 
     def save(step: int) -> None:
         meta["steps"] = step
@@ -225,6 +259,12 @@ def run(args: argparse.Namespace) -> Path:
         save_training_checkpoint(args.out, TrainingCheckpoint(cfg, model.state_dict(), state, step, dict(meta)))
         if history:
             plot_curves(history, curves_path, title=f"{args.out.name}: {cfg.name}, {step} steps")
+        if args.probe_windows:
+            row = {"step": step, **probe(model, sampler, args.probe_windows, prompts)}
+            with probe_path.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            tqdm.write(f"uss-train: probe at step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()
+                                                                          if k != "step"))  # fmt: skip
 
     save.since = time.perf_counter()
     bar = tqdm(total=steps, initial=start, desc="uss-train", unit="step", disable=args.no_progress, mininterval=2)
@@ -253,6 +293,8 @@ def run(args: argparse.Namespace) -> Path:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.probe_windows < 0:
+        parser.error(f"--probe-windows: expected >= 0, got {args.probe_windows}")
     for name in ("steps", "loss_steps", "batch_size", "save_every", "threads", "stop_after"):
         value = getattr(args, name)
         if value is not None and value < 1:
