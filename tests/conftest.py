@@ -1,8 +1,16 @@
 """Shared pytest setup: benchmark tests run only when asked for with `-m bench`; torch runs on one thread."""
 
+import importlib.util
 import sys
 
 import pytest
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # torch._dynamo (imported lazily when an AdamW optimiser is built) segfaults when it is first loaded after
+    # MuJoCo's EGL renderer has started in the same process; load it up front whenever torch is installed.
+    if importlib.util.find_spec("torch") is not None:
+        import torch._dynamo  # noqa: F401
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
