@@ -16,103 +16,49 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
-
-FORMAT_VERSION = 1  # uss_sim.dataset.FORMAT_VERSION (checked against it at run time)
 
 
 def rollout_episode(robot, policy, seed: int, split: str, prompt: str, beta: float = 0.0, teacher=None) -> dict:
     """One episode driven by `policy` (a uss_sim policy) and labelled by the teacher, as uss-sim-data arrays.
 
-    robot: uss_sim.SimRobot; returns the keys of uss_sim.dataset.record_episode, with meta["dagger"] saying
-    which policy drove, with which prompt, and how many steps the teacher drove instead (beta mixing).
+    robot: uss_sim.SimRobot; returns the keys of uss_sim.dataset.record_episode (which records it), with
+    meta["dagger"] saying which policy drove, with which prompt, and how many steps the teacher drove instead
+    (beta mixing).
     """
-    from uss_sim.control import waypoints_to_velocity
-    from uss_sim.dataset import FORMAT_VERSION as SIM_FORMAT
-    from uss_sim.teacher import Teacher
+    from uss_sim.dataset import record_episode
 
-    if SIM_FORMAT != FORMAT_VERSION:
-        raise RuntimeError(f"uss_sim writes dataset format {SIM_FORMAT}; this DAgger writer knows {FORMAT_VERSION}")
     if not 0.0 <= beta <= 1.0:
         raise ValueError(f"beta: expected a probability in [0, 1], got {beta!r}")
-    teacher = teacher or Teacher(limits=robot.limits)
     rng = np.random.default_rng([int(seed), 0xDA66])
-    robot.reset(seed, split)
-    policy.start(robot, prompt)
-    keys = ("frames", "waypoints", "visibility", "commands", "teacher_commands", "robot_pose", "target_pose",
-            "target_pixels")  # fmt: skip
-    rows: dict[str, list] = {k: [] for k in keys}
     teacher_steps = 0
+
+    def drive(teacher_command: np.ndarray) -> np.ndarray:
+        nonlocal teacher_steps
+        action = policy.act(robot)  # every step, so a server session's memory sees every frame
+        if beta > 0 and rng.random() < beta:
+            teacher_steps += 1
+            return teacher_command
+        return np.asarray(action.command)
+
     try:
-        while not robot.done:
-            plan = teacher.plan(robot.world)  # the label for the state the policy brought the robot to
-            tcmd = np.array(waypoints_to_velocity(plan.waypoints, teacher.waypoint_dt))
-            rows["frames"].append(robot.frames().copy())
-            rows["waypoints"].append(plan.waypoints)
-            rows["visibility"].append(plan.visibility)
-            rows["robot_pose"].append(robot.world.robot_pose.copy())
-            rows["target_pose"].append(robot.world.target_pose())
-            rows["target_pixels"].append(robot.target_pixels)
-            rows["teacher_commands"].append(tcmd)
-            action = policy.act(robot)  # every step, so a server session's memory sees every frame
-            if beta > 0 and rng.random() < beta:
-                robot.apply(*tcmd)
-                teacher_steps += 1
-            else:
-                robot.apply(*action.command)
-            rows["commands"].append(robot.last_command.copy())  # after the base's clamping
+        episode = record_episode(robot, seed, split, teacher=teacher, drive=drive,
+                                 start=lambda: policy.start(robot, prompt))  # fmt: skip
     finally:
         policy.close()
-    result = robot.result()
-    p, spec = robot.prompts, robot.spec
-    meta = {
-        "format_version": FORMAT_VERSION,
-        "seed": int(seed),
-        "split": split,
-        "scene": {"seed": spec.scene.seed, "kind": spec.scene.kind, "width_m": spec.scene.width,
-                  "depth_m": spec.scene.depth},  # fmt: skip
-        "instruction": spec.instruction,
-        "people": [asdict(q.appearance) for q in spec.people],
-        "twin": spec.twin,
-        "outcome": asdict(result),
-        "views": robot.views,
-        "image_size": robot.rig.image_size,
-        "hfov_rad": robot.rig.hfov,
-        "control_dt_s": 0.1,
-        "waypoint_dt_s": teacher.waypoint_dt,
-        "num_waypoints": int(np.asarray(rows["waypoints"][0]).shape[0]),
-        "noise": 0.0,
-        "max_steps": robot.max_steps,
-        "dagger": {"policy": policy.name, "prompt": prompt, "beta": beta, "teacher_steps": teacher_steps},
-    }
-    return {
-        "frames": np.stack(rows["frames"]).astype(np.uint8),  # [t, v, h, w, 3]
-        "waypoints": np.stack(rows["waypoints"]).astype(np.float32),  # [t, m, 2] teacher, robot frame at t
-        "visibility": np.stack(rows["visibility"]).astype(bool),  # [t, v]
-        "commands": np.stack(rows["commands"]).astype(np.float32),  # [t, 3] executed
-        "teacher_commands": np.stack(rows["teacher_commands"]).astype(np.float32),  # [t, 3]
-        "robot_pose": np.stack(rows["robot_pose"]).astype(np.float32),  # [t, 3] world (x, y, yaw)
-        "target_pose": np.stack(rows["target_pose"]).astype(np.float32),
-        "target_pixels": np.asarray(rows["target_pixels"], dtype=np.int32),
-        "intrinsics": robot.intrinsics.astype(np.float32),
-        "poses": robot.poses.astype(np.float32),
-        "prompt_view": np.int64(p.view),
-        "prompt_text": np.str_(p.text),
-        "prompt_box": p.box.astype(np.float32),
-        "prompt_point": p.point.astype(np.float32),
-        "prompt_mask": p.mask.astype(bool),
-        "meta": np.str_(json.dumps(meta)),
-    }
+    meta = json.loads(str(episode["meta"]))
+    meta["dagger"] = {"policy": policy.name, "prompt": prompt, "beta": beta, "teacher_steps": teacher_steps}
+    episode["meta"] = np.str_(json.dumps(meta))
+    return episode
 
 
 def collect(robot, policy, out: Path, split: str, seeds: list[int], prompts: tuple[str, ...], beta: float = 0.0,
             progress: bool = True) -> Path:  # fmt: skip
     """Roll out `seeds`, write one .npz each and the split's index (uss-sim-data's layout); returns the index."""
     from tqdm import tqdm
-    from uss_sim.dataset import episode_path, write_episode
+    from uss_sim.dataset import FORMAT_VERSION, episode_path, write_episode
 
     out.mkdir(parents=True, exist_ok=True)
     rows = []

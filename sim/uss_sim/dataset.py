@@ -9,6 +9,7 @@ saw, the teacher's M waypoints (robot frame at t) and per-view visibility, and t
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
@@ -23,18 +24,32 @@ FORMAT_VERSION = 1
 NOISE_SCALE = np.array([0.25, 0.15, 0.3])  # (m/s, m/s, rad/s) of command noise at noise = 1
 
 
-def record_episode(robot: SimRobot, seed: int, split: str, noise: float = 0.0, teacher: Teacher | None = None) -> dict:
-    """Run one teacher-driven episode and return its arrays (see sim/README.md for every field)."""
+def record_episode(
+    robot: SimRobot,
+    seed: int,
+    split: str,
+    noise: float = 0.0,
+    teacher: Teacher | None = None,
+    drive: Callable[[np.ndarray], np.ndarray] | None = None,
+    start: Callable[[], None] | None = None,
+) -> dict:
+    """Run one teacher-labelled episode and return its arrays (see sim/README.md for every field).
+
+    By default the teacher's own command (plus `noise`) drives. `drive(teacher_command) -> command` lets
+    another policy drive instead (the DAgger round); it is called once per step after the observation is
+    recorded. `start()` runs right after the robot is reset (e.g. to open a policy's session).
+    """
     if not noise >= 0:
         raise ValueError(f"noise must be >= 0 (a multiple of {NOISE_SCALE.tolist()} m/s, m/s, rad/s), got {noise!r}")
     teacher = teacher or Teacher(limits=robot.limits)
     rng = np.random.default_rng([int(seed), 0xDA7A])
     robot.reset(seed, split)
+    if start is not None:
+        start()
     frames, wps, vis, cmds, tcmds, rposes, tposes, pixels = [], [], [], [], [], [], [], []
     while not robot.done:
-        plan = teacher.plan(robot.world)
+        plan = teacher.plan(robot.world)  # the label for the state the robot is actually in
         tcmd = np.array(waypoints_to_velocity(plan.waypoints, teacher.waypoint_dt))
-        cmd = tcmd + (rng.normal(0.0, 1.0, 3) * NOISE_SCALE * noise if noise > 0 else 0.0)
         frames.append(robot.frames().copy())
         wps.append(plan.waypoints)
         vis.append(plan.visibility)
@@ -42,6 +57,10 @@ def record_episode(robot: SimRobot, seed: int, split: str, noise: float = 0.0, t
         tposes.append(robot.world.target_pose())
         pixels.append(robot.target_pixels)
         tcmds.append(tcmd)
+        if drive is not None:
+            cmd = drive(tcmd)
+        else:
+            cmd = tcmd + (rng.normal(0.0, 1.0, 3) * NOISE_SCALE * noise if noise > 0 else 0.0)
         robot.apply(*cmd)
         cmds.append(robot.last_command.copy())  # after the base's clamping
     result = robot.result()
