@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from uss_client import protocol as P
 
 # --- graph input/output names (the ONNX contract; see docs/ARCHITECTURE.md) ---------------------------
 
@@ -63,7 +64,7 @@ PROMPT_OUTPUTS = (
     "point_tokens",  # f32 [b, point_tokens, c]
     "mask_anchor",  # f32 [b, p, c], V_1 + Flatten(phi(m_1)), stored in the memory's anchor slot
 )
-PROMPT_TYPES = ("text", "point", "box", "mask")
+PROMPT_TYPES = P.PROMPT_TYPES  # the wire protocol owns the list
 
 
 @dataclass(frozen=True)

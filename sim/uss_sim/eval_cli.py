@@ -9,13 +9,15 @@ from __future__ import annotations
 import argparse
 import sys
 
+from uss_client import protocol as P
+
 from .episodes import MAX_STEPS, SPLITS
 from .evaluate import format_table, run_split, write_report
 from .metrics import aggregate
 from .policies import POLICIES, make_policy
 from .sim_robot import SimRobot
 
-PROMPTS = ("text", "point", "box", "mask")
+PROMPTS = P.PROMPT_TYPES
 
 
 def build_parser() -> argparse.ArgumentParser:
