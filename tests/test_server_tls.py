@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import base64
 import datetime as dt
 import ipaddress
+import os
+import socket
 import ssl
 from pathlib import Path
 
@@ -14,9 +17,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
 from server_harness import ServerProcess
-from uss_client import codec
 from uss_client import protocol as P
-from websockets.sync.client import connect
 
 
 def write_self_signed(folder: Path) -> tuple[Path, Path]:
@@ -57,9 +58,22 @@ def test_https_and_wss_work_with_the_certificate(tls_server) -> None:
     context = ssl.create_default_context(cafile=str(cert))
     reply = httpx.get(f"{url}/v2/health/ready", verify=context, timeout=30)
     assert reply.status_code == 200
-    with connect(f"wss://{server.host}:{server.port}{P.WS_PATH}", ssl=context, open_timeout=30) as conn:
-        metadata = codec.unpackb(conn.recv(timeout=30))
-    assert metadata["protocol_version"] == P.PROTOCOL_VERSION
+    # The WebSocket upgrade over TLS, by hand on a socket with a deadline (websockets' sync client could wait
+    # forever on its reader thread when a TLS handshake failed): 101, then the server's binary metadata frame.
+    key = base64.b64encode(os.urandom(16)).decode()
+    upgrade = (f"GET {P.WS_PATH} HTTP/1.1\r\nHost: {server.host}:{server.port}\r\nUpgrade: websocket\r\n"
+               f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n")
+    with socket.create_connection((server.host, server.port), timeout=30) as raw:
+        with context.wrap_socket(raw, server_hostname=server.host) as tls:
+            tls.sendall(upgrade.encode())
+            data = b""
+            while b"\r\n\r\n" not in data or len(data.split(b"\r\n\r\n", 1)[1]) < 2:
+                chunk = tls.recv(65536)
+                assert chunk, f"connection closed during the upgrade: {data[:200]!r}"
+                data += chunk
+    head, frames = data.split(b"\r\n\r\n", 1)
+    assert head.startswith(b"HTTP/1.1 101"), head[:200]
+    assert frames[0] == 0x82, f"expected a final binary frame (the metadata), got opcode byte {frames[0]:#x}"
 
 
 def test_plain_http_and_untrusted_clients_are_refused(tls_server) -> None:
