@@ -265,7 +265,7 @@ class TrackState:
         waypoints = np.asarray(outputs["waypoints"][0], np.float32)  # [m, 2]
         logits = np.asarray(outputs["presence_logits"][0], np.float64)  # [v]
         presence = (1.0 / (1.0 + np.exp(-logits))).astype(np.float32)
-        self.bank.push(np.ascontiguousarray(outputs["frame_tokens"][0], dtype=np.float32))  # [v, p, c]
+        self.bank.push(outputs["frame_tokens"][0])  # [v, p, c]; push takes any layout, copies once into the ring
 
         dt = None if self.timestamp is None else request.timestamp - self.timestamp
         fallback = bool(np.all(presence < PRESENCE_THRESHOLD))
