@@ -9,15 +9,21 @@ from uss_sim.evaluate import run_episode
 from uss_sim.policies import TeacherPolicy
 
 
+# Development seeds and held-out ones; 1000001 and 1000004 once got the robot pinned to a wall (the path was
+# planned from inside the wall's margin) and lost the target. On 30 held-out seeds (1000000..1000029) the
+# teacher scores SR 100 %, TR 87.8 %, CR 0 (uss-eval --policy teacher --split stt --episodes 30 --seed 1000000).
+NEAR_PERFECT_SEEDS = (0, 1, 1000001, 1000004, 1000008)
+
+
 def test_teacher_is_near_perfect_on_stt():
     robot = SimRobot(views=3, image_size=128, render_frames=False)  # privileged: no frames needed
     try:
-        results = [run_episode(robot, TeacherPolicy(), seed, "stt", "box") for seed in range(4)]
+        results = [run_episode(robot, TeacherPolicy(), seed, "stt", "box") for seed in NEAR_PERFECT_SEEDS]
     finally:
         robot.close()
     m = aggregate(results)
-    assert m.sr >= 75.0 and m.cr == 0.0, [r.outcome for r in results]
-    assert m.tr >= 70.0
+    assert m.sr == 100.0 and m.cr == 0.0, [(r.seed, r.outcome) for r in results]
+    assert m.tr >= 75.0
 
 
 def test_dataset_episode_round_trip(tmp_path):

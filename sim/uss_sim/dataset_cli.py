@@ -1,6 +1,9 @@
 """`uss-sim-data`: write teacher-labelled episodes for training (one .npz per episode, see sim/README.md).
 
     uss-sim-data --split dt --episodes 300 --seed 0 --out data/sim --workers 2
+
+The split's index is rewritten (atomically) after every episode, so a stopped run leaves a readable data
+set; running the same command again skips the seeds its index already lists (same settings only).
 """
 
 from __future__ import annotations
@@ -34,6 +37,29 @@ def _one(seed: int) -> tuple[int, str, int, str]:
     return seed, path.name, int(ep["frames"].shape[0]), json.loads(str(ep["meta"]))["outcome"]["outcome"]
 
 
+def _write_index(out: Path, split: str, cfg: dict, rows: list[tuple[int, str, int, str]]) -> None:
+    index = {"format_version": FORMAT_VERSION, **cfg, "episodes": [
+        {"seed": s, "file": f, "steps": n, "outcome": o} for s, f, n, o in sorted(rows)]}  # fmt: skip
+    path = out / f"index_{split}.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(index, indent=1))
+    tmp.replace(path)  # atomic: readers never see a half-written index
+
+
+def _done_rows(out: Path, split: str, cfg: dict) -> list[tuple[int, str, int, str]]:
+    """Episodes a previous run with the same settings listed and whose files exist (to skip them)."""
+    path = out / f"index_{split}.json"
+    if not path.is_file():
+        return []
+    index = json.loads(path.read_text())
+    keys = [k for k in cfg if k != "out"]  # the same folder may be named by another path
+    settings = {k: index.get(k) for k in keys}
+    if index.get("format_version") != FORMAT_VERSION or settings != {k: cfg[k] for k in keys}:
+        raise SystemExit(f"uss-sim-data: error: {path} was written with other settings ({settings}); "
+                         f"use another --out or remove it")  # fmt: skip
+    return [(r["seed"], r["file"], r["steps"], r["outcome"]) for r in index["episodes"] if (out / r["file"]).is_file()]
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="uss-sim-data", description=__doc__.splitlines()[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -53,29 +79,34 @@ def main(argv: list[str] | None = None) -> int:
     cfg = {"split": args.split, "views": args.views, "image_size": args.image_size, "max_steps": args.max_steps,
            "noise": args.noise, "out": str(args.out)}
     args.out.mkdir(parents=True, exist_ok=True)
-    seeds = list(range(args.seed, args.seed + args.episodes))
-    rows, t0 = [], time.perf_counter()
-    if args.workers == 1:
+    rows = _done_rows(args.out, args.split, cfg)
+    done = {r[0] for r in rows}
+    seeds = [s for s in range(args.seed, args.seed + args.episodes) if s not in done]
+    if done:
+        print(f"uss-sim-data: {len(done)} episodes already in {args.out}, {len(seeds)} to write", file=sys.stderr)
+    t0 = time.perf_counter()
+    if args.workers == 1 or len(seeds) <= 1:
         _init_worker(cfg)
         it = map(_one, seeds)
         pool = None
     else:
         pool = mp.get_context("spawn").Pool(args.workers, initializer=_init_worker, initargs=(cfg,))
         it = pool.imap_unordered(_one, seeds)
+    new_steps = 0
     try:
         for row in tqdm(it, total=len(seeds), desc=f"uss-sim-data {args.split}", unit="ep"):
             rows.append(row)
+            new_steps += row[2]
+            _write_index(args.out, args.split, cfg, rows)
     finally:
         if pool is not None:
             pool.close()
             pool.join()
-    rows.sort()
-    steps = sum(r[2] for r in rows)
-    index = {"format_version": FORMAT_VERSION, **cfg, "episodes": [
-        {"seed": s, "file": f, "steps": n, "outcome": o} for s, f, n, o in rows]}
-    (args.out / f"index_{args.split}.json").write_text(json.dumps(index, indent=1))
+    _write_index(args.out, args.split, cfg, rows)
+    steps = new_steps
     dt = time.perf_counter() - t0
-    print(f"wrote {len(rows)} episodes, {steps} steps in {dt:.0f} s ({steps / dt:.0f} steps/s) to {args.out}")
+    print(f"wrote {len(seeds)} episodes, {steps} steps in {dt:.0f} s ({steps / max(dt, 1e-9):.0f} steps/s) to "
+          f"{args.out} ({len(rows)} listed in index_{args.split}.json)")  # fmt: skip
     return 0
 
 

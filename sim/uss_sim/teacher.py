@@ -6,7 +6,8 @@ At each step:
     [1.5, 2.2] m (so the robot neither circles nor closes in on a standing person). Moved to the nearest free
     spot if it lies in an obstacle.
  2. short-horizon path from the robot to that point on the free space (straight when in line of sight,
-    else A* on the clearance grid), extended by the target's predicted motion (constant velocity);
+    else A* on the clearance grid; from the nearest spot with clearance when the robot stands too close to
+    a wall), extended by the target's predicted motion (constant velocity);
  3. rollout over M * waypoint_dt seconds in 0.1 s steps: the robot advances along the path at the target's
     speed (velocity matching) plus `catch_up` times the arc-length gap to the moving following point,
     never passing it, capped by what the base's limits allow in that direction while its heading turns
@@ -69,9 +70,7 @@ class Teacher:
         if not nav.is_free(follow[0], follow[1], self.clearance):
             follow = nav.nearest_free(follow, self.clearance, 1.5)
             follow = r0.copy() if follow is None else follow
-        path = nav.astar(r0, follow, self.clearance) if nav.is_free(r0[0], r0[1], self.clearance) else []
-        if not path:
-            path = [r0, follow]
+        path = self._path(nav, r0, follow)
         horizon = self.num_waypoints * self.waypoint_dt
         base_len = path_length(path)
         # The following point moves with the target: extend the path along the predicted motion while free.
@@ -94,6 +93,21 @@ class Teacher:
             d = target_ahead - wp[-1]
             wp[-1] = wp[-1] + 0.3 * d / max(float(np.linalg.norm(d)), 1e-6)
         return TeacherPlan(wp.astype(np.float32), wp_world, follow, world.keypoint_visibility(0))
+
+    def _path(self, nav, start: np.ndarray, goal: np.ndarray) -> list[np.ndarray]:
+        """Polyline from the robot to the following point over the free space. A robot inside a wall's
+        planning margin (pushed there by command noise, a person or a corner) first steps to the nearest spot
+        with full clearance: planning from where it stands would find no path, and the straight line that
+        remained pressed it into the wall while the target walked away."""
+        entry = start
+        if not nav.is_free(start[0], start[1], self.clearance):
+            free = nav.nearest_free(start, self.clearance, 1.0)
+            if free is not None:
+                entry = np.asarray(free, dtype=np.float64)
+        path = nav.astar(entry, goal, self.clearance)
+        if path and entry is not start:
+            path = [start, *path]
+        return path or [start, goal]
 
     def _follow_point(self, robot: np.ndarray, target: np.ndarray, heading: np.ndarray, speed: float) -> np.ndarray:
         away = robot - target
