@@ -8,7 +8,6 @@ from uss_sim.dataset import load_episode, record_episode, write_episode
 from uss_sim.evaluate import run_episode
 from uss_sim.policies import TeacherPolicy
 
-
 # Development seeds and held-out ones; 1000001 and 1000004 once got the robot pinned to a wall (the path was
 # planned from inside the wall's margin) and lost the target. On 30 held-out seeds (1000000..1000029) the
 # teacher scores SR 100 %, TR 87.8 %, CR 0 (uss-eval --policy teacher --split stt --episodes 30 --seed 1000000).
