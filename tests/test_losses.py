@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from uss_export.losses import presence_loss, uss_loss, waypoint_loss, world_model_loss
+from uss_export.losses import presence_loss, target_token_loss, uss_loss, waypoint_loss, world_model_loss
 
 
 def test_waypoint_loss_is_l1_over_2m_then_batch_mean() -> None:
@@ -72,7 +72,8 @@ def test_total_is_the_weighted_sum_and_terms_are_returned() -> None:
     assert terms.presence.item() == pytest.approx(math.log(2))
     assert terms.world_model.item() == pytest.approx(l_wm, rel=1e-5)
     assert terms.total.item() == pytest.approx(1.0 + 0.05 * math.log(2) + 0.2 * l_wm, rel=1e-6)
-    assert set(terms.as_floats()) == {"total", "waypoint", "presence", "world_model"}
+    assert set(terms.as_floats()) == {"total", "waypoint", "presence", "world_model", "token"}
+    assert terms.token.item() == 0.0  # the paper's objective: no auxiliary term
     no_wm = uss_loss(*wp, *pres, None, None, lambda_pres=0.05, lambda_wm=0.2, beta=1.0)
     assert no_wm.world_model.item() == 0.0
     assert no_wm.total.item() == pytest.approx(1.0 + 0.05 * math.log(2), rel=1e-6)
@@ -88,3 +89,18 @@ def test_mismatched_shapes_name_the_term() -> None:
     with pytest.raises(ValueError, match="wm_pred, wm_target"):
         uss_loss(torch.zeros(1, 2, 2), torch.zeros(1, 2, 2), torch.zeros(1, 3), torch.zeros(1, 3),
                  torch.zeros(1, 2, 4), None, 0.05, 0.2, 1.0)  # fmt: skip
+
+
+def test_token_term_is_soft_bce_and_joins_the_total_with_its_weight() -> None:
+    logits = torch.tensor([[[0.0, 2.0, -1.0]]])  # [b, v, p]
+    cover = torch.tensor([[[0.5, 1.0, 0.0]]])
+    want = torch.nn.functional.binary_cross_entropy_with_logits(logits, cover)
+    assert target_token_loss(logits, cover).item() == pytest.approx(want.item())
+    wp, pres = (torch.zeros(1, 2, 2), torch.ones(1, 2, 2)), (torch.zeros(1, 3), torch.ones(1, 3))
+    terms = uss_loss(*wp, *pres, None, None, 0.05, 0.2, 1.0, logits, cover, lambda_token=0.5)
+    assert terms.token.item() == pytest.approx(want.item())
+    assert terms.total.item() == pytest.approx(1.0 + 0.05 * math.log(2) + 0.5 * want.item(), rel=1e-6)
+    with pytest.raises(ValueError, match="token_logits, token_cover"):
+        uss_loss(*wp, *pres, None, None, 0.05, 0.2, 1.0, logits, None, lambda_token=0.5)
+    with pytest.raises(ValueError, match="target tokens"):
+        target_token_loss(logits, cover[..., :2])

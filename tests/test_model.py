@@ -163,6 +163,21 @@ def test_poses_have_no_effect_without_geometry(model: USS) -> None:
     assert_differs(step(model, dict(inputs, poses=turned)).state, on.state)
 
 
+def test_code_on_tokens_reaches_the_values_and_stays_off_without_geometry() -> None:
+    """petr_on_tokens adds the code to the decoder's values too (same weights, other output); with geometry
+    off the code is zero, so both placements give the same plan."""
+    keys_only, on_tokens = build(CFG), build(CFG.replace(petr_on_tokens=True))
+    on_tokens.load_state_dict(keys_only.state_dict())
+    inputs = tensors(mc.example_step_inputs(CFG))
+    assert_differs(step(on_tokens, inputs).state, step(keys_only, inputs).state)
+    off = dict(inputs, geometry_valid=torch.zeros(1, dtype=torch.bool))
+    assert_same(step(on_tokens, off).waypoints, step(keys_only, off).waypoints)
+    for planner_init in ("trunc_normal", "xavier"):
+        build(CFG.replace(planner_init=planner_init))
+    with pytest.raises(ValueError, match="planner_init"):
+        build(CFG.replace(planner_init="orthogonal"))
+
+
 def test_presence_logits_are_per_view(model: USS) -> None:
     inputs = tensors(mc.example_step_inputs(CFG))
     base = step(model, inputs)

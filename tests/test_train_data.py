@@ -189,3 +189,31 @@ def test_folder_weights_share_the_draws_between_folders(sim_data, tmp_path):
         D.WindowSampler(store, CFG, loss_steps=2, folder_weights=[1.0])
     with pytest.raises(ValueError, match="folder_weights"):
         D.WindowSampler(store, CFG, loss_steps=2, folder_weights=[0.0, 0.0])
+
+
+def test_target_token_labels_cover_the_target_where_it_is_visible(store):
+    ep = store.episode(0)
+    t = ep["frames"].shape[0]
+    labels = D.target_token_labels(ep, list(range(t)), CFG)  # [t, v, p]
+    assert labels.shape == (t, CFG.views, CFG.num_tokens) and labels.min() >= 0 and labels.max() <= 1
+    assert np.all(labels.sum(-1)[~ep["visibility"]] == 0)  # not visible -> nothing to find
+    # Frame 0: the labelled tokens hold the target's rendered mask (the box prompt's cuboid, projected).
+    mask = D.model_mask(ep["prompt_mask"], CFG.image_size)[0]  # [h, w]
+    g = CFG.grid
+    mask_cover = mask.reshape(g, CFG.image_size // g, g, CFG.image_size // g).mean(axis=(1, 3)).reshape(-1)
+    assert mask_cover.sum() > 0
+    inside = mask_cover[labels[0, 0] > 0].sum() / mask_cover.sum()
+    assert inside > 0.95, inside
+    sampler = D.WindowSampler(store, CFG, loss_steps=2)
+    item = sampler.window(0, t - 2, "box")
+    frames, _ = D.window_frames(t - 2, 2, CFG.memory_length)
+    np.testing.assert_array_equal(item["target_tokens"].numpy(), labels[frames])
+
+
+def test_context_frames_caps_the_memory_filling_frames(store):
+    t = store.episode(0)["frames"].shape[0]
+    sampler = D.WindowSampler(store, CFG, loss_steps=2, context_frames=1)
+    item = sampler.window(0, t - 2, "box")
+    assert item["context_frames"] == 2 and item["images"].shape[0] == 4  # frame 0, frame t-3, 2 loss steps
+    with pytest.raises(ValueError, match="context_frames"):
+        D.WindowSampler(store, CFG, context_frames=-1)

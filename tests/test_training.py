@@ -285,3 +285,24 @@ def test_a_tiny_batch_overfits() -> None:
     losses = [tr.train_step(model, batch, optimizer, scheduler)["total"] for _ in range(steps)]
     assert losses[-1] < 0.5 * losses[0], losses
     assert sum(losses[-5:]) < sum(losses[:5]), losses
+
+
+def test_token_loss_trains_a_head_that_is_not_exported() -> None:
+    cfg = SMALL.replace(lambda_token=1.0)
+    model = build(cfg)
+    assert model.target_token_head is not None
+    assert not any(name.startswith("target_token_head") for name, _ in model.inference_named_parameters())
+    batch = make_batch(cfg)
+    b, t, v = batch["images"].shape[:3]
+    with pytest.raises(ValueError, match="target_tokens: required"):
+        tr.window_loss(model, batch)
+    cover = torch.zeros(b, t, v, cfg.num_tokens)
+    cover[0, :, 0, :4] = 1.0  # the target fills sample 0's first tokens of view 0
+    terms = tr.window_loss(model, dict(batch, target_tokens=cover))
+    assert terms.token.item() > 0
+    terms.total.backward()
+    assert model.target_token_head.weight.grad.abs().sum() > 0
+    assert model.representation.fusion.blocks[-1].write.norm_q.weight.grad.abs().sum() > 0  # Z_f learns from it
+    with pytest.raises(ValueError, match="target_tokens"):
+        tr.window_loss(model, dict(batch, target_tokens=cover[..., :3]))
+    assert build().target_token_head is None  # lambda_token 0: the paper's model, nothing extra

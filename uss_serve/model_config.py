@@ -140,11 +140,21 @@ class USSConfig:
     use_world_model: bool = True  # ablation switch (paper Table 4 "w/o WM")
     lambda_pres: float = 0.05
     lambda_wm: float = 0.2
+    # Not in the paper: weight of the auxiliary per-token target loss used to train from scratch at small
+    # scale (docs/ARCHITECTURE.md, "Training at small scale"); 0 = the paper's objective exactly.
+    lambda_token: float = 0.0
+    # Planner Linear init: "trunc_normal" (std 0.02, the ViT/BERT convention for pretrained-scale runs) or
+    # "xavier" (DETR's transformer init: attention starts far from uniform, so short from-scratch runs learn).
+    planner_init: str = "trunc_normal"
     smoothl1_beta: float = 1.0  # not published; PyTorch's default
     ema_momentum: float = 0.996  # not published; BYOL/JEPA-style value for short trainings
     depth_bins: int = 64  # PETR depth bins
     petr_depth_min: float = 1.0  # metres (PETR d_0)
     petr_depth_max: float = 10.0  # metres; indoor following
+    # Where the PETR code goes: False = the keys of the decoder's cross-attention only (PETR's code,
+    # REFERENCE.md section 4); True = added to the fused tokens themselves, keys and values (the paper's
+    # wording, "add a 3D positional encoding to the fused visual tokens"), so an attended token brings its ray.
+    petr_on_tokens: bool = False
     petr_range: tuple[float, float, float, float, float, float] = (-10.0, -10.0, -2.0, 10.0, 10.0, 3.0)
     image_mean: tuple[float, float, float] = (0.5, 0.5, 0.5)
     image_std: tuple[float, float, float] = (0.5, 0.5, 0.5)

@@ -11,7 +11,7 @@ matplotlib.use("Agg")  # files only: training runs headless
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-TERMS = ("total", "waypoint", "presence", "world_model", "lr")
+TERMS = ("total", "waypoint", "presence", "world_model", "token", "lr")
 
 
 def moving_average(values: np.ndarray, window: int) -> np.ndarray:
@@ -28,13 +28,14 @@ def plot_curves(history: list[dict], path: str | os.PathLike, title: str = "") -
     """Write `history` (one dict per step: "step" and the TERMS) as a PNG; returns the path."""
     if not history:
         raise ValueError("history: expected at least one logged step, got none")
-    missing = [t for t in ("step", *TERMS) if t not in history[0]]
+    missing = [t for t in ("step", *TERMS) if t not in history[0] and t != "token"]
     if missing:
         raise ValueError(f"history: entries lack {missing} (expected keys step, {', '.join(TERMS)})")
+    terms = [t for t in TERMS if t in history[0]]  # "token" only when the auxiliary loss is logged
     steps = np.array([h["step"] for h in history])
     window = max(1, len(history) // 50)
-    fig, axes = plt.subplots(1, len(TERMS), figsize=(4 * len(TERMS), 3.2))
-    for ax, term in zip(axes, TERMS, strict=True):
+    fig, axes = plt.subplots(1, len(terms), figsize=(4 * len(terms), 3.2))
+    for ax, term in zip(axes, terms, strict=True):
         values = np.array([h[term] for h in history], dtype=np.float64)
         ax.plot(steps, values, color="0.75", linewidth=0.6, label="per step")
         if term != "lr":

@@ -28,11 +28,16 @@ from PIL import Image
 from uss_serve.model_config import PROMPT_TYPES, USSConfig
 from uss_serve.tokenizer import ClipTokenizer
 
+from .petr import quaternion_to_rotation
 from .training import WindowBatch
 
 FORMAT_VERSION = 1  # uss_sim.dataset.FORMAT_VERSION; read here without importing the simulator (MuJoCo)
 _EPISODE_KEYS = ("frames", "waypoints", "visibility", "intrinsics", "poses", "prompt_view", "prompt_text",
-                 "prompt_box", "prompt_point", "prompt_mask", "meta")  # fmt: skip
+                 "prompt_box", "prompt_point", "prompt_mask", "robot_pose", "target_pose", "meta")  # fmt: skip
+# The target's coarse upright cuboid for the token labels: half extents (m) around its base, as the simulator's
+# box prompt (uss_sim.world.cuboid, arms and legs included), and its top when the meta lacks a height.
+_TARGET_HALF_EXTENT = 0.3
+_DEFAULT_HEIGHT = 1.75
 
 
 @dataclass(frozen=True)
@@ -145,11 +150,19 @@ class WindowSampler:
     """Draws training windows (`WindowBatch`) from an `EpisodeStore`, one prompt type per batch."""
 
     def __init__(self, store: EpisodeStore, cfg: USSConfig, loss_steps: int = 4, batch_size: int = 1,
-                 tokenizer: ClipTokenizer | None = None, folder_weights: list[float] | None = None):  # fmt: skip
+                 tokenizer: ClipTokenizer | None = None, folder_weights: list[float] | None = None,
+                 context_frames: int | None = None):  # fmt: skip
         """folder_weights: share of the draws given to each dataset folder (in the store's order), e.g. [1, 1]
-        for half original data and half DAgger rollouts; None draws every window with equal probability."""
+        for half original data and half DAgger rollouts; None draws every window with equal probability.
+        context_frames: at most this many memory-filling frames before the loss steps (besides the prompt
+        frame); None = memory_length, the full bank. Fewer is cheaper: the loss steps then meet a partly
+        filled bank, as the server's first steps of a session do, and later loss steps of the window still
+        read the earlier ones from the memory."""
         if loss_steps < 1:
             raise ValueError(f"loss_steps: expected >= 1, got {loss_steps}")
+        if context_frames is not None and context_frames < 0:
+            raise ValueError(f"context_frames: expected >= 0 or None, got {context_frames}")
+        self.context = cfg.memory_length if context_frames is None else min(context_frames, cfg.memory_length)
         if batch_size < 1:
             raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
         self.store, self.cfg, self.loss_steps, self.batch_size = store, cfg, loss_steps, batch_size
@@ -211,7 +224,7 @@ class WindowSampler:
         cfg = self.cfg
         ep = self.store.episode(episode)
         path = self.store.records[episode].path
-        frames_idx, context = window_frames(j, self.loss_steps, cfg.memory_length)
+        frames_idx, context = window_frames(j, self.loss_steps, self.context)
         t_all, v, fh, fw, _ = ep["frames"].shape
         if frames_idx[-1] >= t_all:
             raise ValueError(f"window: loss steps {j}..{j + self.loss_steps - 1} beyond the {t_all} frames of {path}")
@@ -232,6 +245,7 @@ class WindowSampler:
             "intrinsics": torch.from_numpy(ep["intrinsics"].astype(np.float32)),  # [v, 4] pixels (frame = model)
             "poses": torch.from_numpy(ep["poses"].astype(np.float32)),  # [v, 7]
             "prompt_view": torch.tensor(int(ep["prompt_view"]), dtype=torch.int64),
+            "target_tokens": torch.from_numpy(target_token_labels(ep, frames_idx, cfg)),  # [t, v, p]
             "context_frames": context,
         }
         if prompt_type == "text":
@@ -248,11 +262,55 @@ class WindowSampler:
         return out
 
 
+def target_token_labels(ep: dict, frames_idx: list[int], cfg: USSConfig) -> np.ndarray:
+    """Per frame and view, the share of each token's patch covered by the target's projected box: f32 [t, v, p].
+
+    The box is the pixel extent of the target's upright cuboid (base at target_pose, top at its height)
+    projected through the episode's rig; views where the target is not visible (out of the frustum or
+    occluded, the visibility label) get all zeros. Training-only labels for the auxiliary token loss
+    (docs/ARCHITECTURE.md, "Training at small scale"); computed from the stored poses, so format 1 data serves.
+    """
+    height = float(ep["meta"].get("people", [{}])[0].get("height", _DEFAULT_HEIGHT))
+    r = _TARGET_HALF_EXTENT
+    corners = np.array([[sx * r, sy * r, z] for sx in (-1, 1) for sy in (-1, 1) for z in (0.0, height)])  # [8, 3]
+    robot = ep["robot_pose"][frames_idx].astype(np.float64)  # [t, 3] world (x, y, yaw)
+    target = ep["target_pose"][frames_idx].astype(np.float64)  # [t, 3]
+    # Corners in the robot frame of each frame: rotate the world offset by -yaw.
+    offset = target[:, None, :2] + corners[None, :, :2] - robot[:, None, :2]  # [t, 8, 2]
+    c, s = np.cos(robot[:, 2])[:, None], np.sin(robot[:, 2])[:, None]
+    p_robot = np.stack([c * offset[..., 0] + s * offset[..., 1], -s * offset[..., 0] + c * offset[..., 1],
+                        np.broadcast_to(corners[None, :, 2], offset.shape[:2])], axis=-1)  # [t, 8, 3]  # fmt: skip
+    poses = ep["poses"].astype(np.float64)  # [v, 7] camera-in-robot
+    rotation = quaternion_to_rotation(torch.from_numpy(poses[:, 3:])).numpy()  # [v, 3, 3] camera -> robot
+    p_cam = np.einsum("tvkj,vji->tvki", p_robot[:, None] - poses[None, :, None, :3], rotation)  # R^T (p - t)
+    fx, fy, cx, cy = (ep["intrinsics"].astype(np.float64)[None, :, None, i] for i in range(4))  # [1, v, 1]
+    z = p_cam[..., 2]
+    front = z > 0.05
+    safe = np.where(front, z, 1.0)
+    u = fx * p_cam[..., 0] / safe + cx  # [t, v, 8]
+    w = fy * p_cam[..., 1] / safe + cy
+    # Extent of the corners in front of the camera; none in front -> an empty box (lo > hi covers nothing).
+    x1, x2 = np.where(front, u, np.inf).min(-1), np.where(front, u, -np.inf).max(-1)  # [t, v]
+    y1, y2 = np.where(front, w, np.inf).min(-1), np.where(front, w, -np.inf).max(-1)
+    size, grid = cfg.image_size, cfg.grid
+    x1, x2, y1, y2 = (np.clip(a, 0, size) for a in (x1, x2, y1, y2))
+    edges = np.arange(grid + 1) * (size / grid)
+    def cover(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:  # [t, v] -> [t, v, grid] share of each cell row/col
+        overlap = np.minimum(hi[..., None], edges[1:]) - np.maximum(lo[..., None], edges[:-1])
+        return np.clip(overlap / (size / grid), 0.0, 1.0)
+    labels = cover(y1, y2)[..., :, None] * cover(x1, x2)[..., None, :]  # [t, v, grid, grid], rows then columns
+    visible = ep["visibility"][frames_idx].astype(bool)  # [t, v]
+    return (labels.reshape(*labels.shape[:2], grid * grid) * visible[..., None]).astype(np.float32)
+
+
 def model_mask(mask: np.ndarray, size: int) -> np.ndarray:
     """bool [fh, fw] -> f32 [1, size, size] of {0, 1}, by the server's rule (area resize, then >= half)."""
     levels = np.where(mask, 255, 0).astype(np.uint8)
     resized = np.asarray(Image.fromarray(levels, mode="L").resize((size, size), Image.BILINEAR))
     return (resized >= 128).astype(np.float32)[None]
+
+
+_PER_FRAME = ("images", "waypoints", "visibility", "target_tokens")  # window keys with a time axis
 
 
 def collate(items: list[dict], prompt_type: str) -> WindowBatch:
@@ -268,7 +326,7 @@ def collate(items: list[dict], prompt_type: str) -> WindowBatch:
         for x in items:
             keep = [0, *range(x["images"].shape[0] - frames + 1, x["images"].shape[0])]
             drop = x["images"].shape[0] - frames
-            cut.append({**{k: (v[keep] if k in ("images", "waypoints", "visibility") else v) for k, v in x.items()},
+            cut.append({**{k: (v[keep] if k in _PER_FRAME else v) for k, v in x.items()},
                         "context_frames": x["context_frames"] - drop})  # fmt: skip
         items = cut
     stacked = {k: torch.stack([x[k] for x in items]) for k in items[0] if k != "context_frames"}

@@ -15,7 +15,8 @@ from .layers import FFN_RATIO, DecoderLayer
 
 
 class ViewDecoder(nn.Module):
-    """[S^; v^] = Dec([Q; q_pres], Z~): keys Z_f + PETR code, values Z_f; shared by all views.
+    """[S^; v^] = Dec([Q; q_pres], Z~): keys Z_f + PETR code, values Z_f (or both Z_f + code when
+    cfg.petr_on_tokens); shared by all views.
 
     Returns the view state S^ [n, q, c] and one presence logit per view [n].
     Reading: q_pres is learned per view index (the paper writes q_pres^(n)).
@@ -31,6 +32,7 @@ class ViewDecoder(nn.Module):
         )
         self.norm = nn.LayerNorm(cfg.dim)
         self.presence = nn.Linear(cfg.dim, 1)
+        self.code_on_tokens = cfg.petr_on_tokens
 
     def forward(
         self, queries: torch.Tensor, z_fused: torch.Tensor, key_pos: torch.Tensor
@@ -39,6 +41,8 @@ class ViewDecoder(nn.Module):
         n = queries.shape[0]
         presence = self.presence_query.repeat(n // self.views, 1, 1)  # [n, 1, c], view index fastest
         x = torch.cat([queries, presence], dim=1)  # [n, q + 1, c]
+        if self.code_on_tokens:  # Z~ = Z_f + code: the attended values carry each token's robot-frame ray
+            z_fused, key_pos = z_fused + key_pos, None
         for layer in self.layers:
             x = layer(x, z_fused, key_pos=key_pos)
         x = self.norm(x)

@@ -23,6 +23,7 @@ class LossTerms(NamedTuple):
     waypoint: torch.Tensor
     presence: torch.Tensor
     world_model: torch.Tensor  # zero when the world model is off or the window has no next frame
+    token: torch.Tensor  # auxiliary target-token term (not the paper's); zero when lambda_token is 0
 
     def as_floats(self) -> dict[str, float]:
         return {name: float(value.detach()) for name, value in self._asdict().items()}
@@ -57,6 +58,14 @@ def world_model_loss(pred: torch.Tensor, target: torch.Tensor, beta: float) -> t
     return F.smooth_l1_loss(pred_n, target_n, beta=beta)  # mean over b, n and c
 
 
+def target_token_loss(logits: torch.Tensor, cover: torch.Tensor) -> torch.Tensor:
+    """logits [b, v, p], cover [b, v, p] in [0, 1] (share of each token's patch inside the target's box) ->
+    scalar BCE-with-logits against the soft cover, mean over tokens, views and batch. Not the paper's: the
+    auxiliary term that makes a from-scratch encoder find the prompted target (ARCHITECTURE.md)."""
+    _same_shape("target tokens", logits, cover)
+    return F.binary_cross_entropy_with_logits(logits, cover.to(logits.dtype))
+
+
 def uss_loss(
     waypoints: torch.Tensor,
     waypoints_target: torch.Tensor,
@@ -67,11 +76,18 @@ def uss_loss(
     lambda_pres: float,
     lambda_wm: float,
     beta: float,
+    token_logits: torch.Tensor | None = None,
+    token_cover: torch.Tensor | None = None,
+    lambda_token: float = 0.0,
 ) -> LossTerms:
-    """The total objective and its terms; pass wm_pred = wm_target = None when there is no world-model term."""
+    """The total objective and its terms; pass wm_pred = wm_target = None when there is no world-model term,
+    and token_logits = token_cover = None (the paper's objective) unless the auxiliary token loss is on."""
     wp = waypoint_loss(waypoints, waypoints_target)
     pres = presence_loss(presence_logits, visible)
     if (wm_pred is None) != (wm_target is None):
         raise ValueError("wm_pred, wm_target: give both or neither")
     wm = world_model_loss(wm_pred, wm_target, beta) if wm_pred is not None else wp.new_zeros(())
-    return LossTerms(wp + lambda_pres * pres + lambda_wm * wm, wp, pres, wm)
+    if (token_logits is None) != (token_cover is None):
+        raise ValueError("token_logits, token_cover: give both or neither")
+    tok = target_token_loss(token_logits, token_cover) if token_logits is not None else wp.new_zeros(())
+    return LossTerms(wp + lambda_pres * pres + lambda_wm * wm + lambda_token * tok, wp, pres, wm, tok)

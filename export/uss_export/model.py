@@ -85,12 +85,15 @@ class Representation(nn.Module):
         intrinsics: torch.Tensor,
         poses: torch.Tensor,
         geometry_valid: torch.Tensor,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """All inputs per view ([n, ...]) -> (S^ [n, q, c], presence logits [n])."""
+        return_fused: bool = False,
+    ) -> tuple[torch.Tensor, ...]:
+        """All inputs per view ([n, ...]) -> (S^ [n, q, c], presence logits [n]), and with `return_fused` also
+        the target-conditioned tokens Z_f [n, p, c] (training reads them for the auxiliary token loss)."""
         z = self.memory(frame_tokens, memory, memory_age, memory_valid)  # [n, p, c]
         queries, z_fused = self.fusion(z, prompt_tokens, prompt_mask)  # [n, q, c], [n, p, c]
         key_pos = self.petr(intrinsics, poses, geometry_valid).to(z_fused.dtype)  # [n, p, c]
-        return self.decoder(queries, z_fused, key_pos)
+        state, presence = self.decoder(queries, z_fused, key_pos)
+        return (state, presence, z_fused) if return_fused else (state, presence)
 
 
 class USS(nn.Module):
@@ -99,6 +102,8 @@ class USS(nn.Module):
 
     def __init__(self, cfg: USSConfig):
         super().__init__()
+        if cfg.planner_init not in ("trunc_normal", "xavier"):
+            raise ValueError(f"planner_init: expected 'trunc_normal' or 'xavier', got {cfg.planner_init!r}")
         self.cfg = cfg
         self.vision = VisionTransformer(cfg.vision)  # initialises itself (pe.py) or loads PE-Spatial
         self.text = TextTransformer(cfg.text)  # likewise, PE-Core; frozen in training
@@ -106,6 +111,9 @@ class USS(nn.Module):
         self.prompts = PromptEncoder(cfg)
         self.waypoint_head = WaypointDecoder(cfg)
         self.world_model = WorldModel(cfg) if cfg.use_world_model else None
+        # Training-only: per-token "is this the prompted target" logit on Z_f (the auxiliary loss of
+        # docs/ARCHITECTURE.md, "Training at small scale"); absent when lambda_token is 0, never exported.
+        self.target_token_head = nn.Linear(cfg.dim, 1) if cfg.lambda_token > 0 else None
         self._init_planner_weights()
         self.ema_pathway = make_ema_copy(self.representation) if cfg.use_world_model else None
 
@@ -114,17 +122,20 @@ class USS(nn.Module):
     def _init_planner_weights(self) -> None:
         """The one place planner weights are drawn (fixed order, so torch.manual_seed makes it reproducible).
 
-        Linears: truncated normal std 0.02, zero bias; convs (mask encoder): Kaiming normal, since a 1-channel
-        3x3 input has a fan-in of 9; LayerNorms: identity; learned queries and embeddings: normal std 0.02.
+        Linears: truncated normal std 0.02 (or Xavier uniform, cfg.planner_init), zero bias; convs (mask
+        encoder): Kaiming normal, since a 1-channel 3x3 input has a fan-in of 9; LayerNorms: identity; learned
+        queries and embeddings: normal std 0.02.
         The PE towers are left to pe.py's init and the released checkpoints.
         """
         planner = [self.representation, self.prompts, self.waypoint_head]
-        if self.world_model is not None:
-            planner.append(self.world_model)
+        planner += [m for m in (self.world_model, self.target_token_head) if m is not None]
         for part in planner:
             for module in part.modules():
                 if isinstance(module, nn.Linear):
-                    nn.init.trunc_normal_(module.weight, std=_INIT_STD, a=-2 * _INIT_STD, b=2 * _INIT_STD)
+                    if self.cfg.planner_init == "xavier":
+                        nn.init.xavier_uniform_(module.weight)
+                    else:
+                        nn.init.trunc_normal_(module.weight, std=_INIT_STD, a=-2 * _INIT_STD, b=2 * _INIT_STD)
                     nn.init.zeros_(module.bias)
                 elif isinstance(module, nn.Conv2d):
                     nn.init.kaiming_normal_(module.weight, nonlinearity="relu")
@@ -188,9 +199,10 @@ class USS(nn.Module):
         intrinsics: torch.Tensor,
         poses: torch.Tensor,
         geometry_valid: torch.Tensor,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        return_fused: bool = False,
+    ) -> tuple[torch.Tensor, ...]:
         """Run `pathway` (online or EMA) per view: frame_tokens [b*v, p, c] and contract-shaped inputs ->
-        (S_t [b, v * q, c], presence logits [b, v])."""
+        (S_t [b, v * q, c], presence logits [b, v]), and with `return_fused` also Z_f [b, v, p, c]."""
         cfg = self.cfg
         v, s, p, c, l = cfg.views, cfg.memory_slots, cfg.num_tokens, cfg.dim, cfg.prompt_length
         check_input("prompt_tokens", prompt_tokens, (None, l, c))
@@ -205,7 +217,7 @@ class USS(nn.Module):
         def per_view(x: torch.Tensor) -> torch.Tensor:  # [b, ...] -> [b * v, ...], view index fastest
             return x[:, None].expand(-1, v, *x.shape[1:]).reshape(-1, *x.shape[1:])
 
-        state, presence = pathway(
+        out = pathway(
             frame_tokens,
             per_view(prompt_tokens),  # [n, l, c]: every view reads the same prompt
             per_view(prompt_mask),  # [n, l]
@@ -215,8 +227,10 @@ class USS(nn.Module):
             intrinsics.reshape(-1, 4),  # [n, 4]
             poses.reshape(-1, 7),  # [n, 7]
             per_view(geometry_valid),  # [n]
+            return_fused=return_fused,
         )
-        return state.reshape(-1, v * cfg.num_queries, c), presence.reshape(-1, v)
+        state, presence = out[0].reshape(-1, v * cfg.num_queries, c), out[1].reshape(-1, v)
+        return (state, presence, out[2].reshape(-1, v, p, c)) if return_fused else (state, presence)
 
     def step(
         self,

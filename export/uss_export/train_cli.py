@@ -36,7 +36,8 @@ from .training import apply_freezing, build_optimizer, cosine_schedule, train_st
 
 # Arguments that fix the run: a resumed run must repeat them, or its schedule and data would silently change.
 _PROBE_SEED = 0x9B0BE  # fixed probe windows, the same for every run and seed
-_RECIPE_KEYS = ("seed", "steps", "loss_steps", "batch_size", "warmup", "prompts", "splits", "data", "data_weights")
+_RECIPE_KEYS = ("seed", "steps", "loss_steps", "context_frames", "batch_size", "warmup", "prompts", "splits", "data",
+                "data_weights")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -56,6 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--splits", default=None, help="comma list of splits to train on (default: all found)")
     p.add_argument("--prompts", default=",".join(PROMPT_TYPES), help="prompt types, cycled one per step")
     p.add_argument("--loss-steps", type=int, default=4, help="loss steps per window (after the context frames)")
+    p.add_argument("--context-frames", type=int, default=None,
+                   help="memory-filling frames before a window's loss steps (default: memory_length, a full bank)")
     p.add_argument("--batch-size", type=int, default=1, help="windows per step (paper: 1 per GPU)")
     p.add_argument("--warmup", type=int, default=None, help="linear warm-up steps (default: 3%% of steps)")
     p.add_argument("--lr", type=float, default=None, help="planner learning rate (default: the config's, 5e-5)")
@@ -65,6 +68,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="image-encoder blocks trained, counted from the last (default: the config's)")
     p.add_argument("--memory-length", type=int, default=None, help="memory-bank frames (ablation: 0)")
     p.add_argument("--no-world-model", action="store_true", help="ablation: train without L_wm and the EMA target")
+    p.add_argument("--planner-init", choices=("trunc_normal", "xavier"), default=None,
+                   help="planner Linear init (default: the config's)")
+    p.add_argument("--petr-on-tokens", action="store_true",
+                   help="add the PETR code to the fused tokens (keys and values), not to the keys only")
+    p.add_argument("--lambda-token", type=float, default=None,
+                   help="weight of the auxiliary per-token target loss, not the paper's (default: the config's; "
+                        "0 = the paper's objective exactly)")
     p.add_argument("--init", type=Path, default=None,
                    help="start from this checkpoint's weights and config (fresh optimiser and schedule)")
     p.add_argument("--resume", action="store_true", help="continue --out from its last saved step")
@@ -98,6 +108,14 @@ def model_config(args: argparse.Namespace) -> USSConfig:
         changes["memory_length"] = args.memory_length
     if args.no_world_model:
         changes["use_world_model"] = False
+    if args.planner_init is not None:
+        changes["planner_init"] = args.planner_init
+    if args.petr_on_tokens:
+        changes["petr_on_tokens"] = True
+    if args.lambda_token is not None:
+        if not args.lambda_token >= 0:
+            raise ValueError(f"--lambda-token: expected >= 0, got {args.lambda_token}")
+        changes["lambda_token"] = args.lambda_token
     return cfg.replace(**changes)
 
 
@@ -150,7 +168,8 @@ def simulator_version() -> str:
 
 def _recipe(args: argparse.Namespace, steps: int, warmup: int, prompts: tuple[str, ...],
             splits: tuple[str, ...] | None) -> dict:  # fmt: skip
-    return {"seed": args.seed, "steps": steps, "loss_steps": args.loss_steps, "batch_size": args.batch_size,
+    return {"seed": args.seed, "steps": steps, "loss_steps": args.loss_steps, "context_frames": args.context_frames,
+            "batch_size": args.batch_size,
             "warmup": warmup, "prompts": list(prompts), "splits": None if splits is None else list(splits),
             "data": [str(d.resolve()) for d in args.data], "data_weights": args.data_weight}  # fmt: skip
 
@@ -185,7 +204,8 @@ def run(args: argparse.Namespace) -> Path:
     elif init is not None:
         # The architecture is the initial weights'; only the optimisation may change (e.g. a lower lr).
         fixed = {"--trainable-blocks": args.trainable_blocks, "--memory-length": args.memory_length,
-                 "--no-world-model": args.no_world_model or None}  # fmt: skip
+                 "--no-world-model": args.no_world_model or None, "--lambda-token": args.lambda_token,
+                 "--planner-init": args.planner_init, "--petr-on-tokens": args.petr_on_tokens or None}  # fmt: skip
         given = [k for k, v in fixed.items() if v is not None]
         if given:
             raise ValueError(f"--init: {', '.join(given)} cannot change the architecture of {args.init}")
@@ -198,7 +218,8 @@ def run(args: argparse.Namespace) -> Path:
     store = EpisodeStore(args.data, cache, splits)
     if args.data_weight is not None and len(args.data_weight) != len(args.data):
         raise ValueError(f"--data-weight: expected one per --data ({len(args.data)}), got {len(args.data_weight)}")
-    sampler = WindowSampler(store, cfg, args.loss_steps, args.batch_size, folder_weights=args.data_weight)
+    sampler = WindowSampler(store, cfg, args.loss_steps, args.batch_size, folder_weights=args.data_weight,
+                            context_frames=args.context_frames)  # fmt: skip
     epochs = args.epochs if args.epochs is not None else cfg.epochs
     steps = args.steps or max(1, math.ceil(epochs * sampler.windows / args.loss_steps / args.batch_size))
     if steps < 2:
@@ -230,7 +251,7 @@ def run(args: argparse.Namespace) -> Path:
         "recipe": recipe,
         "objective": {"lambda_pres": cfg.lambda_pres, "lambda_wm": cfg.lambda_wm if cfg.use_world_model else 0.0,
                       "ema_momentum": cfg.ema_momentum, "world_model": cfg.use_world_model,
-                      "memory_length": cfg.memory_length},  # fmt: skip
+                      "memory_length": cfg.memory_length, "lambda_token": cfg.lambda_token},  # fmt: skip
         "optimiser": {"lr": cfg.lr, "backbone_lr_mult": cfg.backbone_lr_mult, "weight_decay": cfg.weight_decay,
                       "grad_clip": cfg.grad_clip, "schedule": "cosine", "trainable_vision_blocks":
                       cfg.vision.trainable_blocks, "parameters": counts},  # fmt: skip
@@ -278,7 +299,7 @@ def run(args: argparse.Namespace) -> Path:
             row = {"step": step, "prompt": prompt_type, **out}
             history.append(row)
             log.write(json.dumps(row) + "\n")
-            for k in ("total", "waypoint", "presence", "world_model"):
+            for k in ("total", "waypoint", "presence", "world_model", "token"):
                 smooth[k] = out[k] if k not in smooth else 0.98 * smooth[k] + 0.02 * out[k]
             bar.set_postfix({k[:5]: f"{v:.3f}" for k, v in smooth.items()} | {"lr": f"{out['lr']:.1e}"}, refresh=False)
             bar.update(1)
@@ -295,6 +316,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.probe_windows < 0:
         parser.error(f"--probe-windows: expected >= 0, got {args.probe_windows}")
+    if args.context_frames is not None and args.context_frames < 0:
+        parser.error(f"--context-frames: expected >= 0, got {args.context_frames}")
     for name in ("steps", "loss_steps", "batch_size", "save_every", "threads", "stop_after"):
         value = getattr(args, name)
         if value is not None and value < 1:

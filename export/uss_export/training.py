@@ -55,6 +55,9 @@ class WindowBatch:
     # The first `context_frames` frames only fill the memory (encoder and projection, no gradient, no loss), so
     # that a window can train with a full memory bank for the price of a few encoder passes.
     context_frames: int = 0
+    # [b, t, v, p] share of each token's patch covered by the target (data.target_token_labels), for the
+    # auxiliary token loss; required when the model has a target_token_head, ignored otherwise.
+    target_tokens: torch.Tensor | None = None
 
     def validate(self, cfg: USSConfig) -> None:
         if self.images.dim() != 6:
@@ -74,6 +77,8 @@ class WindowBatch:
             )
         if self.prompt_type not in PROMPT_TYPES:
             raise ValueError(f"prompt_type: expected one of {PROMPT_TYPES}, got {self.prompt_type!r}")
+        if self.target_tokens is not None:
+            check_input("target_tokens", self.target_tokens, (b, t, v, cfg.num_tokens))
         if self.prompt_view is not None:
             check_input("prompt_view", self.prompt_view, (b,), torch.int64)
             if bool(((self.prompt_view < 0) | (self.prompt_view >= v)).any()):
@@ -287,18 +292,25 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
     tokens = model.representation.project(features.flatten(0, 2)).reshape(b, t_len, v, p, c)  # [b, t, v, p, c]
     prompt_tokens, prompt_mask, anchor = encode_window_prompt(model, batch, tokens[:, 0])
 
+    token_head = model.target_token_head
+    if token_head is not None and batch.target_tokens is None:
+        raise ValueError("target_tokens: required by the auxiliary token loss (lambda_token > 0), got None")
     bank = TorchMemoryBank(cfg, b, like=tokens)
     if anchor is not None:
         bank.set_anchor(anchor)
-    states, presences, plans, memories = [], [], [], []
+    states, presences, plans, memories, token_logits = [], [], [], [], []
     for t in range(t_len):
         if t < k:  # context: the memory stores projected frame tokens, which do not depend on the memory
             bank.push(tokens[:, t])
             continue
         memory = bank.read()
-        state, presence = model.sparse_state(
-            model.representation, tokens[:, t].reshape(b * v, p, c), prompt_tokens, prompt_mask, *memory, *geometry
-        )  # [b, v*q, c], [b, v]
+        out = model.sparse_state(
+            model.representation, tokens[:, t].reshape(b * v, p, c), prompt_tokens, prompt_mask, *memory, *geometry,
+            return_fused=token_head is not None,
+        )  # fmt: skip  # [b, v*q, c], [b, v] (, Z_f [b, v, p, c])
+        state, presence = out[:2]
+        if token_head is not None:
+            token_logits.append(token_head(out[2])[..., 0])  # [b, v, p]
         plans.append(model.waypoint_head(state))  # [b, m, 2]
         states.append(state)
         presences.append(presence)
@@ -331,6 +343,9 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
         cfg.lambda_pres,
         cfg.lambda_wm,
         cfg.smoothl1_beta,
+        torch.stack(token_logits, dim=1) if token_logits else None,  # [b, steps, v, p]
+        batch.target_tokens[:, k:] if token_logits else None,
+        cfg.lambda_token,
     )
 
 
