@@ -145,3 +145,32 @@ def test_curves(tmp_path):
         plot_curves([], tmp_path / "x.png")
     with pytest.raises(ValueError, match="lack"):
         plot_curves([{"step": 0, "total": 1.0}], tmp_path / "x.png")
+
+
+def test_small_scale_recipe_with_a_pretrained_encoder(straight, sim_data, tmp_path, capsys):
+    """The departures of docs/ARCHITECTURE.md "Training at small scale", all switched on, end to end."""
+    from uss_export.pretrain_vision import main as pretrain_main
+
+    vision = tmp_path / "vision.pt"
+    assert pretrain_main(["--data", str(sim_data), "--out", str(vision), "--steps", "1", "--frames", "1",
+                          "--no-progress"]) == 0  # fmt: skip
+    out = tmp_path / "small.pt"
+    args = ["--data", str(sim_data), "--out", str(out), "--steps", "2", *FAST, "--vision-checkpoint", str(vision),
+            "--trainable-blocks", "0", "--lambda-token", "1.0", "--planner-init", "xavier", "--petr-on-tokens",
+            "--context-frames", "1"]  # fmt: skip
+    assert main(args) == 0
+    ckpt = load_training_checkpoint(out)
+    cfg = ckpt.config
+    assert cfg.lambda_token == 1.0 and cfg.planner_init == "xavier" and cfg.petr_on_tokens
+    assert ckpt.meta["vision_checkpoint"] == "vision.pt" and ckpt.meta["recipe"]["context_frames"] == 1
+    pretrained = torch.load(vision, weights_only=True)["state_dict"]
+    torch.testing.assert_close(ckpt.model_state["vision.conv1.weight"], pretrained["visual.conv1.weight"])  # frozen
+    history = [json.loads(line) for line in out.with_suffix(".history.jsonl").read_text().splitlines()]
+    assert all(h["token"] > 0 for h in history)
+    model, _ = build_model("tiny", checkpoint=str(out))
+    assert model.target_token_head is not None  # trained with it; the export leaves it out:
+    assert not any(n.startswith("target_token_head") for n, _ in model.inference_named_parameters())
+    capsys.readouterr()
+    assert main(["--data", str(sim_data), "--out", str(tmp_path / "x.pt"), "--steps", "2", "--no-progress",
+                 "--init", str(straight), "--vision-checkpoint", str(vision)]) == 2  # fmt: skip
+    assert "--vision-checkpoint: only for a new run" in capsys.readouterr().err

@@ -75,6 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lambda-token", type=float, default=None,
                    help="weight of the auxiliary per-token target loss, not the paper's (default: the config's; "
                         "0 = the paper's objective exactly)")
+    p.add_argument("--vision-checkpoint", type=Path, default=None,
+                   help="PE-Spatial checkpoint for the image encoder (a released one, or uss-pretrain-vision's)")
     p.add_argument("--init", type=Path, default=None,
                    help="start from this checkpoint's weights and config (fresh optimiser and schedule)")
     p.add_argument("--resume", action="store_true", help="continue --out from its last saved step")
@@ -234,6 +236,11 @@ def run(args: argparse.Namespace) -> Path:
 
     torch.manual_seed(args.seed)
     model = USS(cfg)
+    if args.vision_checkpoint is not None:
+        if init is not None or resumed is not None:
+            raise ValueError("--vision-checkpoint: only for a new run (--init and --resume bring their encoder)")
+        report = model.load_pretrained_vision(args.vision_checkpoint)
+        tqdm.write(f"uss-train: image encoder from {args.vision_checkpoint} ({report})")
     if init is not None:
         model.load_state_dict(init.model_state, strict=True)
     counts = apply_freezing(model)
@@ -257,6 +264,7 @@ def run(args: argparse.Namespace) -> Path:
                       cfg.vision.trainable_blocks, "parameters": counts},  # fmt: skip
         "prompt_model": "one model for all prompt types " + ",".join(prompts) + " (one type per step, cycled)",
         "init": args.init.name if args.init else None,
+        "vision_checkpoint": args.vision_checkpoint.name if args.vision_checkpoint else None,
     }
     if init is not None:
         meta["init_meta"] = {k: init.meta.get(k) for k in ("trained_on", "recipe", "steps")}

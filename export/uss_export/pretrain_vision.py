@@ -1,0 +1,178 @@
+"""`uss-pretrain-vision`: a stand-in for PE-Spatial's pretraining at tiny scale, written as a PE checkpoint.
+
+    uss-pretrain-vision --config tiny --data /work/runs/data --out runs/vision/pe_tiny.pt --steps 600
+    uss-train ... --vision-checkpoint runs/vision/pe_tiny.pt --trainable-blocks 0
+
+The paper's planner starts from an image encoder that already knows what a person is. Released PE weights
+cannot be downloaded here and a random encoder's tokens barely say where a person stands (a per-token MLP
+probe on them does no better than the position prior), so this tool trains the `tiny` image encoder on the
+simulator's single-person (STT) frames to mark, per token, the share of its patch covered by the person's
+projected box (`data.target_token_labels`). It is told nothing about prompts or distractors: the person
+detector carries over to every split, and choosing *which* person stays the planner's job.
+
+The result is saved in PE's checkpoint layout (`visual.` keys), so `uss-train --vision-checkpoint` loads it
+through the same loader as a released PE-Spatial checkpoint. Deterministic for a seed; progress bar, a
+history JSONL and a curve PNG beside the checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from tqdm import tqdm
+
+from uss_serve.model_config import USSConfig, get_config
+
+from .curves import moving_average
+from .data import EpisodeStore, target_token_labels
+from .pe import VisionTransformer
+
+_SPLITS = ("stt",)  # one person in view: the cover label is "a person", not "the prompted person"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="uss-pretrain-vision", description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)  # fmt: skip
+    p.add_argument("--config", default="tiny", help="model config name whose image encoder is trained")
+    p.add_argument("--data", action="append", required=True, type=Path, help="uss-sim-data folder(s) with stt")
+    p.add_argument("--out", required=True, type=Path, help="checkpoint to write (PE layout, `visual.` keys)")
+    p.add_argument("--steps", type=int, default=600, help="optimiser steps")
+    p.add_argument("--frames", type=int, default=8, help="frames per step (each gives all its views)")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--weight-decay", type=float, default=0.05)
+    p.add_argument("--seed", type=int, default=0, help="encoder init and frame draws")
+    p.add_argument("--cache", type=Path, default=None, help="uncompressed frame cache (default: DATA/cache)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+class FrameSampler:
+    """Random (episode, frame) draws of the STT episodes as (images [n*v, 3, h, w], cover [n*v, p])."""
+
+    def __init__(self, store: EpisodeStore, cfg: USSConfig):
+        self.store, self.cfg = store, cfg
+        self.steps = np.array([r.steps for r in store.records])
+        if len(self.steps) == 0:
+            raise ValueError("data: no stt episodes (write some with uss-sim-data --split stt)")
+
+    def sample(self, seed: int, step: int, frames: int) -> tuple[torch.Tensor, torch.Tensor]:
+        rng = np.random.default_rng([seed, step, 0x9E7])
+        cfg = self.cfg
+        images, covers = [], []
+        for i in rng.integers(0, len(self.steps), size=frames):
+            ep = self.store.episode(int(i))
+            t = int(rng.integers(0, self.steps[i]))
+            images.append(np.asarray(ep["frames"][t]))  # [v, h, w, 3] uint8
+            covers.append(target_token_labels(ep, [t], cfg)[0])  # [v, p]
+        x = torch.from_numpy(np.stack(images)).permute(0, 1, 4, 2, 3).float() / 255.0  # [n, v, 3, h, w]
+        mean = torch.tensor(cfg.image_mean).view(1, 1, 3, 1, 1)
+        std = torch.tensor(cfg.image_std).view(1, 1, 3, 1, 1)
+        return ((x - mean) / std).flatten(0, 1), torch.from_numpy(np.stack(covers)).flatten(0, 1)
+
+
+def cover_loss(encoder: VisionTransformer, head: nn.Linear, images: torch.Tensor, cover: torch.Tensor) -> torch.Tensor:
+    """BCE-with-logits of the per-token cover (CLS dropped), mean over tokens and images."""
+    logits = head(encoder(images)[:, 1:])[..., 0]  # [n, p]
+    return F.binary_cross_entropy_with_logits(logits, cover)
+
+
+def run(args: argparse.Namespace) -> Path:
+    torch.set_num_threads(args.threads)
+    if args.out.exists():
+        raise FileExistsError(f"--out: {args.out} exists; choose another path")
+    cfg = get_config(args.config)
+    store = EpisodeStore(args.data, args.cache or (args.data[0] / "cache"), splits=_SPLITS)
+    sampler = FrameSampler(store, cfg)
+    torch.manual_seed(args.seed)
+    encoder = VisionTransformer(cfg.vision)  # PE-style init (pe.init_weights), seeded above
+    head = nn.Linear(cfg.vision.width, 1)
+    nn.init.zeros_(head.weight)
+    nn.init.constant_(head.bias, -3.0)  # the cover prior: about 4 % of tokens hold the person
+    params = [*encoder.parameters(), *head.parameters()]
+    optimizer = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
+    warmup = max(1, args.steps // 20)
+
+    def factor(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        return 0.5 * (1 + math.cos(math.pi * (step - warmup) / max(1, args.steps - warmup)))
+
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+    held_out = sampler.sample(args.seed + 1, 0, 16)  # a fixed batch to report, never trained on by design
+    history = []
+    bar = tqdm(range(args.steps), desc="uss-pretrain-vision", unit="step", disable=args.no_progress, mininterval=2)
+    encoder.train()
+    for step in bar:
+        images, cover = sampler.sample(args.seed, step, args.frames)
+        loss = cover_loss(encoder, head, images, cover)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        optimizer.step()
+        scheduler.step()
+        history.append({"step": step, "loss": float(loss.detach()), "lr": scheduler.get_last_lr()[0]})
+        bar.set_postfix(loss=f"{np.mean([h['loss'] for h in history[-20:]]):.4f}", refresh=False)
+    encoder.eval()
+    with torch.no_grad():
+        probe = float(cover_loss(encoder, head, *held_out))
+        prior = float(F.binary_cross_entropy(held_out[1].mean().clamp(1e-4, 1 - 1e-4).expand_as(held_out[1]),
+                                             held_out[1]))  # fmt: skip
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    state = {f"visual.{k}": v for k, v in encoder.state_dict().items()}
+    meta = {"config": cfg.name, "steps": args.steps, "frames_per_step": args.frames, "seed": args.seed,
+            "data": store.summary(), "held_out_bce": probe, "held_out_bce_constant": prior}  # fmt: skip
+    torch.save({"state_dict": state, "uss_meta": json.dumps(meta)}, args.out)
+    args.out.with_suffix(".history.jsonl").write_text("".join(json.dumps(h) + "\n" for h in history))
+    plot_history(history, args.out.with_suffix(".curves.png"))
+    print(f"uss-pretrain-vision: held-out cover BCE {probe:.4f} (constant prior {prior:.4f}); wrote {args.out}",
+          file=sys.stderr)  # fmt: skip
+    return args.out
+
+
+def plot_history(history: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [h["step"] for h in history]
+    values = np.array([h["loss"] for h in history])
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.plot(steps, values, color="0.75", linewidth=0.6, label="per step")
+    ax.plot(steps, moving_average(values, max(1, len(values) // 50)), color="C0", label="moving mean")
+    ax.set_xlabel("step")
+    ax.set_title("person-cover BCE")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    for name in ("steps", "frames", "threads"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name}: expected >= 1, got {getattr(args, name)}")
+    try:
+        run(args)
+    except (ValueError, FileNotFoundError, FileExistsError) as exc:
+        print(f"uss-pretrain-vision: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    sys.exit(main())
