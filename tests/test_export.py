@@ -235,10 +235,18 @@ def test_fp16_export_within_stated_tolerance(tmp_path: Path, exported) -> None:
 
 
 def test_cli_labels_untrained_weights_loudly(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["--config", "tiny", "--no-verify", "--out", str(tmp_path / "m.onnx")]) == 0
+    figures = tmp_path / "eval.json"
+    figures.write_text(json.dumps({"dt_box": {"SR": 0.0, "episodes": 10}}))
+    out = tmp_path / "m.onnx"
+    assert main(["--config", "tiny", "--no-verify", "--evaluation", str(figures), "--out", str(out)]) == 0
     err = capsys.readouterr().err
     assert "UNTRAINED" in err
-    assert read_metadata(tmp_path / "m.onnx")["provenance"]["trained"] is False
+    provenance = read_metadata(tmp_path / "m.onnx")["provenance"]
+    assert provenance["trained"] is False and provenance["evaluation"] == {"dt_box": {"SR": 0.0, "episodes": 10}}
+    with pytest.raises(SystemExit):
+        main(["--config", "tiny", "--no-verify", "--evaluation", str(tmp_path / "nope.json"), "--out",
+              str(tmp_path / "y.onnx")])  # fmt: skip
+    assert "--evaluation: expected a readable JSON file" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["--config", "tinyy", "--out", str(tmp_path / "x.onnx")])
     assert "did you mean tiny" in capsys.readouterr().err

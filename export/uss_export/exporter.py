@@ -248,6 +248,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fp16", action="store_true", help="float16 compute in the step graph (float32 I/O)")
     parser.add_argument("--seed", type=int, default=0, help="seed for random initialisation (default 0)")
     parser.add_argument("--no-verify", action="store_true", help="skip the ONNX Runtime vs PyTorch parity check")
+    parser.add_argument("--evaluation", type=Path, default=None,
+                        help="JSON of evaluation figures (e.g. uss-eval tables) to carry in the model's provenance")
     parser.add_argument("--out", required=True, type=Path, help="main graph file, e.g. uss.onnx")
     args = parser.parse_args(argv)
     if not args.out.name.endswith(".onnx"):
@@ -256,6 +258,11 @@ def main(argv: list[str] | None = None) -> int:
         model, provenance = build_model(args.config, args.checkpoint, args.vision_ckpt, args.text_ckpt, args.seed)
     except (KeyError, FileNotFoundError, ValueError) as exc:
         parser.error(str(exc.args[0] if isinstance(exc, KeyError) else exc))
+    if args.evaluation is not None:
+        try:
+            provenance["evaluation"] = json.loads(args.evaluation.read_text())
+        except (OSError, ValueError) as exc:
+            parser.error(f"--evaluation: expected a readable JSON file, got {args.evaluation} ({exc})")
     print(f"uss-export: config {model.cfg.name}, weights {provenance['weights']}", file=sys.stderr)
     if not provenance.get("trained"):
         print("uss-export: WARNING: these weights are UNTRAINED (seeded random); the model will not track.",
