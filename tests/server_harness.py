@@ -60,11 +60,16 @@ def model_file() -> Path:
     return out
 
 
-def model_config(path: Path) -> USSConfig:
+def model_metadata(path: Path) -> dict:
+    """The "uss" metadata record of an exported model (config, provenance, ...)."""
     import onnx
 
     meta = {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
-    return USSConfig.from_dict(json.loads(meta["uss"])["config"])
+    return json.loads(meta["uss"])
+
+
+def model_config(path: Path) -> USSConfig:
+    return USSConfig.from_dict(model_metadata(path)["config"])
 
 
 # --- a uss-serve process ---------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ from server_harness import (
     make_frames,
     model_config,
     model_file,
+    model_metadata,
 )
 from uss_client import protocol as P
 
@@ -212,7 +213,9 @@ def test_health_ready_and_metrics(server, views):
         assert {P.HTTP_SESSIONS, P.HTTP_SESSIONS + "/{session_id}/step", P.HTTP_MODEL} <= set(paths)
         meta = client.get(P.HTTP_MODEL).json()
         assert meta["views"] == views and meta["protocol_version"] == P.PROTOCOL_VERSION
-        assert meta["model"]["untrained"] is True and set(meta["prompt_types"]) == set(P.PROMPT_TYPES)
+        # The model file's own provenance decides what the server reports (the embedded default is trained).
+        untrained = not model_metadata(model_file())["provenance"].get("trained", False)
+        assert meta["model"]["untrained"] is untrained and set(meta["prompt_types"]) == set(P.PROMPT_TYPES)
         with WsClient(server) as ws:
             _start(ws, views)
             ws.request(P.step_message(_frames(views, 1), 0.1, 1, 5))  # an error, to be counted
@@ -223,7 +226,8 @@ def test_health_ready_and_metrics(server, views):
     assert _metric(text, "uss_requests_total", 'transport="ws",type="step"') >= 1
     assert _metric(text, "uss_sessions") >= 1 and _metric(text, "uss_ready") == 1
     assert "uss_queue_depth" in text
-    assert "UNTRAINED" in server.ready_line and "loopback only" in server.ready_line
+    assert ("UNTRAINED" in server.ready_line) is untrained and "loopback only" in server.ready_line
+    assert untrained or "trained weights from" in server.ready_line
 
 
 def test_idle_sessions_expire(views):
