@@ -24,14 +24,18 @@ def moving_average(values: np.ndarray, window: int) -> np.ndarray:
     return (cumulative[idx] - cumulative[start]) / (idx - start)
 
 
-def plot_curves(history: list[dict], path: str | os.PathLike, title: str = "") -> Path:
-    """Write `history` (one dict per step: "step" and the TERMS) as a PNG; returns the path."""
+def plot_curves(history: list[dict], path: str | os.PathLike, title: str = "",
+                terms: tuple[str, ...] | None = None) -> Path:  # fmt: skip
+    """Write `history` (one dict per step: "step" and the terms) as a PNG, one panel per term; returns the
+    path. terms None = uss-train's TERMS ("token" only when it was logged)."""
     if not history:
         raise ValueError("history: expected at least one logged step, got none")
-    missing = [t for t in ("step", *TERMS) if t not in history[0] and t != "token"]
+    required = terms if terms is not None else tuple(t for t in TERMS if t != "token")
+    missing = [t for t in ("step", *required) if t not in history[0]]
     if missing:
-        raise ValueError(f"history: entries lack {missing} (expected keys step, {', '.join(TERMS)})")
-    terms = [t for t in TERMS if t in history[0]]  # "token" only when the auxiliary loss is logged
+        raise ValueError(f"history: entries lack {missing} (expected keys step, {', '.join(required)})")
+    if terms is None:
+        terms = tuple(t for t in TERMS if t in history[0])
     steps = np.array([h["step"] for h in history])
     window = max(1, len(history) // 50)
     fig, axes = plt.subplots(1, len(terms), figsize=(4 * len(terms), 3.2))

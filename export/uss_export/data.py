@@ -234,10 +234,7 @@ class WindowSampler:
         if (fh, fw) != (hw, hw):
             raise ValueError(f"{path}: frames are {fw}x{fh}, the model input is {hw}x{hw} (render the data with "
                              f"uss-sim-data --image-size {hw})")  # fmt: skip
-        frames = np.asarray(ep["frames"][frames_idx])  # [t, v, h, w, 3] uint8
-        mean = torch.tensor(cfg.image_mean).view(1, 1, 3, 1, 1)
-        std = torch.tensor(cfg.image_std).view(1, 1, 3, 1, 1)
-        images = (torch.from_numpy(frames).permute(0, 1, 4, 2, 3).float() / 255.0 - mean) / std  # [t, v, 3, h, w]
+        images = normalised_images(np.asarray(ep["frames"][frames_idx]), cfg)  # [t, v, 3, h, w]
         out = {
             "images": images,
             "waypoints": torch.from_numpy(ep["waypoints"][frames_idx].astype(np.float32)),  # [t, m, 2] metres
@@ -260,6 +257,13 @@ class WindowSampler:
         else:
             out["mask"] = torch.from_numpy(model_mask(ep["prompt_mask"], hw))  # [1, h, w]
         return out
+
+
+def normalised_images(frames: np.ndarray, cfg: USSConfig) -> torch.Tensor:
+    """uint8 RGB [t, v, h, w, 3] -> f32 [t, v, 3, h, w], normalised like the server's preprocessing."""
+    mean = torch.tensor(cfg.image_mean).view(1, 1, 3, 1, 1)
+    std = torch.tensor(cfg.image_std).view(1, 1, 3, 1, 1)
+    return (torch.from_numpy(frames).permute(0, 1, 4, 2, 3).float() / 255.0 - mean) / std
 
 
 def target_token_labels(ep: dict, frames_idx: list[int], cfg: USSConfig) -> np.ndarray:

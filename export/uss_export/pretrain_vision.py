@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 from pathlib import Path
@@ -32,9 +31,10 @@ from tqdm import tqdm
 
 from uss_serve.model_config import USSConfig, get_config
 
-from .curves import moving_average
-from .data import EpisodeStore, target_token_labels
+from .curves import plot_curves
+from .data import EpisodeStore, normalised_images, target_token_labels
 from .pe import VisionTransformer
+from .training import cosine_schedule
 
 _SPLITS = ("stt",)  # one person in view: the cover label is "a person", not "the prompted person"
 
@@ -74,10 +74,8 @@ class FrameSampler:
             t = int(rng.integers(0, self.steps[i]))
             images.append(np.asarray(ep["frames"][t]))  # [v, h, w, 3] uint8
             covers.append(target_token_labels(ep, [t], cfg)[0])  # [v, p]
-        x = torch.from_numpy(np.stack(images)).permute(0, 1, 4, 2, 3).float() / 255.0  # [n, v, 3, h, w]
-        mean = torch.tensor(cfg.image_mean).view(1, 1, 3, 1, 1)
-        std = torch.tensor(cfg.image_std).view(1, 1, 3, 1, 1)
-        return ((x - mean) / std).flatten(0, 1), torch.from_numpy(np.stack(covers)).flatten(0, 1)
+        x = normalised_images(np.stack(images), cfg)  # [n, v, 3, h, w]
+        return x.flatten(0, 1), torch.from_numpy(np.stack(covers)).flatten(0, 1)
 
 
 def cover_loss(encoder: VisionTransformer, head: nn.Linear, images: torch.Tensor, cover: torch.Tensor) -> torch.Tensor:
@@ -100,15 +98,9 @@ def run(args: argparse.Namespace) -> Path:
     nn.init.constant_(head.bias, -3.0)  # the cover prior: about 4 % of tokens hold the person
     params = [*encoder.parameters(), *head.parameters()]
     optimizer = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
-    warmup = max(1, args.steps // 20)
-
-    def factor(step: int) -> float:
-        if step < warmup:
-            return (step + 1) / warmup
-        return 0.5 * (1 + math.cos(math.pi * (step - warmup) / max(1, args.steps - warmup)))
-
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
-    held_out = sampler.sample(args.seed + 1, 0, 16)  # a fixed batch to report, never trained on by design
+    scheduler = cosine_schedule(optimizer, args.steps, warmup_steps=args.steps // 20)
+    # A fixed report batch, drawn apart from the training draws but from the same episodes (not a held-out set).
+    fixed = sampler.sample(args.seed + 1, 0, 16)
     history = []
     bar = tqdm(range(args.steps), desc="uss-pretrain-vision", unit="step", disable=args.no_progress, mininterval=2)
     encoder.train()
@@ -124,39 +116,20 @@ def run(args: argparse.Namespace) -> Path:
         bar.set_postfix(loss=f"{np.mean([h['loss'] for h in history[-20:]]):.4f}", refresh=False)
     encoder.eval()
     with torch.no_grad():
-        probe = float(cover_loss(encoder, head, *held_out))
-        prior = float(F.binary_cross_entropy(held_out[1].mean().clamp(1e-4, 1 - 1e-4).expand_as(held_out[1]),
-                                             held_out[1]))  # fmt: skip
+        probe = float(cover_loss(encoder, head, *fixed))
+        cover = fixed[1]
+        prior = float(F.binary_cross_entropy(cover.mean().clamp(1e-4, 1 - 1e-4).expand_as(cover), cover))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     state = {f"visual.{k}": v for k, v in encoder.state_dict().items()}
     meta = {"config": cfg.name, "steps": args.steps, "frames_per_step": args.frames, "seed": args.seed,
-            "data": store.summary(), "held_out_bce": probe, "held_out_bce_constant": prior}  # fmt: skip
+            "data": store.summary(), "fixed_batch_bce": probe, "fixed_batch_bce_constant": prior}  # fmt: skip
     torch.save({"state_dict": state, "uss_meta": json.dumps(meta)}, args.out)
     args.out.with_suffix(".history.jsonl").write_text("".join(json.dumps(h) + "\n" for h in history))
-    plot_history(history, args.out.with_suffix(".curves.png"))
-    print(f"uss-pretrain-vision: held-out cover BCE {probe:.4f} (constant prior {prior:.4f}); wrote {args.out}",
-          file=sys.stderr)  # fmt: skip
+    plot_curves(history, args.out.with_suffix(".curves.png"), title=f"{args.out.name}: person-cover BCE",
+                terms=("loss", "lr"))  # fmt: skip
+    print(f"uss-pretrain-vision: cover BCE on a fixed batch {probe:.4f} (constant prior {prior:.4f}); "
+          f"wrote {args.out}", file=sys.stderr)  # fmt: skip
     return args.out
-
-
-def plot_history(history: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    steps = [h["step"] for h in history]
-    values = np.array([h["loss"] for h in history])
-    fig, ax = plt.subplots(figsize=(5, 3.2))
-    ax.plot(steps, values, color="0.75", linewidth=0.6, label="per step")
-    ax.plot(steps, moving_average(values, max(1, len(values) // 50)), color="C0", label="moving mean")
-    ax.set_xlabel("step")
-    ax.set_title("person-cover BCE")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -92,18 +92,17 @@ def main(argv: list[str] | None = None) -> int:
     else:
         pool = mp.get_context("spawn").Pool(args.workers, initializer=_init_worker, initargs=(cfg,))
         it = pool.imap_unordered(_one, seeds)
-    new_steps = 0
+    steps = 0  # written by this run
     try:
         for row in tqdm(it, total=len(seeds), desc=f"uss-sim-data {args.split}", unit="ep"):
             rows.append(row)
-            new_steps += row[2]
+            steps += row[2]
             _write_index(args.out, args.split, cfg, rows)
     finally:
         if pool is not None:
             pool.close()
             pool.join()
     _write_index(args.out, args.split, cfg, rows)
-    steps = new_steps
     dt = time.perf_counter() - t0
     print(f"wrote {len(seeds)} episodes, {steps} steps in {dt:.0f} s ({steps / max(dt, 1e-9):.0f} steps/s) to "
           f"{args.out} ({len(rows)} listed in index_{args.split}.json)")  # fmt: skip
