@@ -7,7 +7,14 @@ import math
 import numpy as np
 import pytest
 import torch
-from uss_export.losses import presence_loss, target_token_loss, uss_loss, waypoint_loss, world_model_loss
+from uss_export.losses import (
+    presence_loss,
+    target_attention_loss,
+    target_token_loss,
+    uss_loss,
+    waypoint_loss,
+    world_model_loss,
+)
 
 
 def test_waypoint_loss_is_l1_over_2m_then_batch_mean() -> None:
@@ -72,7 +79,7 @@ def test_total_is_the_weighted_sum_and_terms_are_returned() -> None:
     assert terms.presence.item() == pytest.approx(math.log(2))
     assert terms.world_model.item() == pytest.approx(l_wm, rel=1e-5)
     assert terms.total.item() == pytest.approx(1.0 + 0.05 * math.log(2) + 0.2 * l_wm, rel=1e-6)
-    assert set(terms.as_floats()) == {"total", "waypoint", "presence", "world_model", "token"}
+    assert set(terms.as_floats()) == {"total", "waypoint", "presence", "world_model", "token", "attention"}
     assert terms.token.item() == 0.0  # the paper's objective: no auxiliary term
     no_wm = uss_loss(*wp, *pres, None, None, lambda_pres=0.05, lambda_wm=0.2, beta=1.0)
     assert no_wm.world_model.item() == 0.0
@@ -100,7 +107,28 @@ def test_token_term_is_soft_bce_and_joins_the_total_with_its_weight() -> None:
     terms = uss_loss(*wp, *pres, None, None, 0.05, 0.2, 1.0, logits, cover, lambda_token=0.5)
     assert terms.token.item() == pytest.approx(want.item())
     assert terms.total.item() == pytest.approx(1.0 + 0.05 * math.log(2) + 0.5 * want.item(), rel=1e-6)
-    with pytest.raises(ValueError, match="token_logits, token_cover"):
+    with pytest.raises(ValueError, match="token_cover"):
         uss_loss(*wp, *pres, None, None, 0.05, 0.2, 1.0, logits, None, lambda_token=0.5)
     with pytest.raises(ValueError, match="target tokens"):
         target_token_loss(logits, cover[..., :2])
+
+
+def test_attention_term_is_kl_to_the_normalised_cover_over_views_that_see_the_target() -> None:
+    cover = torch.tensor([[[0.5, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]]])  # [b=1, v=2, p=4]; view 1 sees nothing
+    target = torch.tensor([1 / 3, 2 / 3, 0.0, 0.0])
+    exact = torch.stack([target, target])[None, None].expand(1, 2, 2, 4)  # [b, v, r=2 rows, p]
+    assert target_attention_loss(exact, cover).item() == pytest.approx(0.0, abs=1e-6)
+    uniform = torch.full((1, 2, 2, 4), 0.25)
+    want = float((target[:2] * torch.log(target[:2] / 0.25)).sum())  # view 1 does not count
+    assert target_attention_loss(uniform, cover).item() == pytest.approx(want, rel=1e-6)
+    away = torch.tensor([0.0, 0.0, 0.5, 0.5]).expand(1, 2, 2, 4)  # all weight where the target is not
+    assert target_attention_loss(away, cover).item() > 10
+    assert target_attention_loss(uniform, torch.zeros(1, 2, 4)).item() == 0.0  # no view sees it: no term
+    wp, pres = (torch.zeros(1, 2, 2), torch.ones(1, 2, 2)), (torch.zeros(1, 3), torch.ones(1, 3))
+    terms = uss_loss(*wp, *pres, None, None, 0.05, 0.2, 1.0, None, cover, attention_weights=uniform, lambda_attn=0.5)
+    assert terms.attention.item() == pytest.approx(want, rel=1e-6) and terms.token.item() == 0.0
+    assert terms.total.item() == pytest.approx(1.0 + 0.05 * math.log(2) + 0.5 * want, rel=1e-6)
+    with pytest.raises(ValueError, match="token_cover"):
+        uss_loss(*wp, *pres, None, None, 0.05, 0.2, 1.0, None, None, attention_weights=uniform, lambda_attn=0.5)
+    with pytest.raises(ValueError, match="do not match"):
+        target_attention_loss(uniform[..., :3], cover)

@@ -287,6 +287,43 @@ def test_a_tiny_batch_overfits() -> None:
     assert sum(losses[-5:]) < sum(losses[:5]), losses
 
 
+def test_attention_loss_steers_the_decoder_and_leaves_the_exported_attention_alone() -> None:
+    cfg = SMALL.replace(lambda_attn=1.0)
+    model = build(cfg)
+    batch = make_batch(cfg)
+    b, t, v = batch["images"].shape[:3]
+    with pytest.raises(ValueError, match="target_tokens: required by the auxiliary attention loss"):
+        tr.window_loss(model, batch)
+    cover = torch.zeros(b, t, v, cfg.num_tokens)
+    cover[:, :, 0, :4] = 1.0  # the target fills view 0's first tokens in every sample
+    terms = tr.window_loss(model, dict(batch, target_tokens=cover))
+    assert terms.attention.item() > 0 and terms.token.item() == 0.0
+    terms.total.backward()
+    first = model.representation.decoder.layers[0].cross_attn.attn
+    assert first.q.weight.grad.abs().sum() > 0 and first.k.weight.grad.abs().sum() > 0
+    attended = [layer.cross_attn.attn for layer in model.representation.decoder.layers]
+    assert all(not a.keep_weights and a.weights is None for a in attended)  # switched off again, nothing kept
+    # A few steps on this one loss move head 0's attention onto the target's tokens.
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(15):
+        optimizer.zero_grad()
+        term = tr.window_loss(model, dict(batch, target_tokens=cover)).attention
+        term.backward()
+        optimizer.step()
+        losses.append(term.item())
+    assert losses[-1] < 0.5 * losses[0], losses
+    # Explicit weights (training) and fused SDPA (what is exported) compute the same attention.
+    x, kv = torch.randn(2, 3, cfg.dim), torch.randn(2, 5, cfg.dim)
+    with torch.no_grad():
+        fused = first(x, kv, kv)
+        first.keep_weights = True
+        explicit = first(x, kv, kv)
+        first.keep_weights = False
+    torch.testing.assert_close(explicit, fused, rtol=1e-5, atol=1e-6)
+    assert first.weights.shape == (2, cfg.decoder_heads, 3, 5)
+
+
 def test_token_loss_trains_a_head_that_is_not_exported() -> None:
     cfg = SMALL.replace(lambda_token=1.0)
     model = build(cfg)

@@ -143,6 +143,10 @@ class USSConfig:
     # Not in the paper: weight of the auxiliary per-token target loss used to train from scratch at small
     # scale (docs/ARCHITECTURE.md, "Training at small scale"); 0 = the paper's objective exactly.
     lambda_token: float = 0.0
+    # Not in the paper either: weight of the auxiliary loss that points one head of each view-decoder
+    # cross-attention at the target's tokens (same labels as the token loss; docs/ARCHITECTURE.md). Without
+    # it the small runs' decoder attention stayed diffuse and the plans carried no bearing at all.
+    lambda_attn: float = 0.0
     # Planner Linear init: "trunc_normal" (std 0.02, the ViT/BERT convention for pretrained-scale runs) or
     # "xavier" (DETR's transformer init: attention starts far from uniform, so short from-scratch runs learn).
     planner_init: str = "trunc_normal"

@@ -11,7 +11,8 @@ matplotlib.use("Agg")  # files only: training runs headless
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-TERMS = ("total", "waypoint", "presence", "world_model", "token", "lr")
+TERMS = ("total", "waypoint", "presence", "world_model", "token", "attention", "lr")
+AUXILIARY = ("token", "attention")  # drawn only when logged and switched on (not all zero)
 
 
 def moving_average(values: np.ndarray, window: int) -> np.ndarray:
@@ -27,15 +28,16 @@ def moving_average(values: np.ndarray, window: int) -> np.ndarray:
 def plot_curves(history: list[dict], path: str | os.PathLike, title: str = "",
                 terms: tuple[str, ...] | None = None) -> Path:  # fmt: skip
     """Write `history` (one dict per step: "step" and the terms) as a PNG, one panel per term; returns the
-    path. terms None = uss-train's TERMS ("token" only when it was logged)."""
+    path. terms None = uss-train's TERMS (the auxiliary ones only when logged and not all zero)."""
     if not history:
         raise ValueError("history: expected at least one logged step, got none")
-    required = terms if terms is not None else tuple(t for t in TERMS if t != "token")
+    required = terms if terms is not None else tuple(t for t in TERMS if t not in AUXILIARY)
     missing = [t for t in ("step", *required) if t not in history[0]]
     if missing:
         raise ValueError(f"history: entries lack {missing} (expected keys step, {', '.join(required)})")
     if terms is None:
-        terms = tuple(t for t in TERMS if t in history[0])
+        used = {t for t in AUXILIARY if t in history[0] and any(h[t] != 0 for h in history)}
+        terms = tuple(t for t in TERMS if t not in AUXILIARY or t in used)
     steps = np.array([h["step"] for h in history])
     window = max(1, len(history) // 50)
     fig, axes = plt.subplots(1, len(terms), figsize=(4 * len(terms), 3.2))

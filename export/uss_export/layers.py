@@ -48,7 +48,11 @@ def sinusoidal_code(position: torch.Tensor, dim: int, base: float = 10000.0) -> 
 
 
 class Attention(nn.Module):
-    """Multi-head attention with separate query, key and value inputs (keys may carry a position code)."""
+    """Multi-head attention with separate query, key and value inputs (keys may carry a position code).
+
+    With `keep_weights` set (training only, for the auxiliary attention loss) the weights are computed
+    explicitly and kept in `weights` [b, h, n, k]; the exported graphs never set it and use fused SDPA.
+    """
 
     def __init__(self, dim: int, heads: int):
         super().__init__()
@@ -59,6 +63,8 @@ class Attention(nn.Module):
         self.k = nn.Linear(dim, dim)
         self.v = nn.Linear(dim, dim)
         self.proj = nn.Linear(dim, dim)
+        self.keep_weights = False
+        self.weights: torch.Tensor | None = None
 
     def forward(
         self, x: torch.Tensor, key: torch.Tensor, value: torch.Tensor, bias: torch.Tensor | None = None
@@ -69,7 +75,12 @@ class Attention(nn.Module):
         q = self.q(x).reshape(b, n, h, d).transpose(1, 2)  # [b, h, n, d]
         k = self.k(key).reshape(b, k_len, h, d).transpose(1, 2)  # [b, h, k, d]
         v = self.v(value).reshape(b, k_len, h, d).transpose(1, 2)  # [b, h, k, d]
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)  # [b, h, n, d]
+        if self.keep_weights:
+            scores = q @ k.transpose(-2, -1) / math.sqrt(d)  # [b, h, n, k]
+            self.weights = torch.softmax(scores if bias is None else scores + bias, dim=-1)
+            y = self.weights @ v  # [b, h, n, d]
+        else:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)  # [b, h, n, d]
         y = y.transpose(1, 2).reshape(b, n, c)  # [b, n, c]
         return self.proj(y)
 

@@ -24,6 +24,7 @@ class LossTerms(NamedTuple):
     presence: torch.Tensor
     world_model: torch.Tensor  # zero when the world model is off or the window has no next frame
     token: torch.Tensor  # auxiliary target-token term (not the paper's); zero when lambda_token is 0
+    attention: torch.Tensor  # auxiliary decoder-attention term (not the paper's); zero when lambda_attn is 0
 
     def as_floats(self) -> dict[str, float]:
         return {name: float(value.detach()) for name, value in self._asdict().items()}
@@ -66,6 +67,26 @@ def target_token_loss(logits: torch.Tensor, cover: torch.Tensor) -> torch.Tensor
     return F.binary_cross_entropy_with_logits(logits, cover.to(logits.dtype))
 
 
+def target_attention_loss(weights: torch.Tensor, cover: torch.Tensor) -> torch.Tensor:
+    """weights [..., r, p] (r attention rows over a view's p tokens, each summing to 1), cover [..., p] ->
+    scalar KL(target || attention) per row, mean over rows and over the views where the target is seen.
+
+    The target distribution is the cover normalised over the view's tokens; views without the target (all-zero
+    cover) do not count. Zero when every row puts its weight where the target is, in proportion to its cover.
+    Not the paper's: the auxiliary term of docs/ARCHITECTURE.md, "Training at small scale".
+    """
+    if weights.dim() < 2 or weights.shape[:-2] != cover.shape[:-1] or weights.shape[-1] != cover.shape[-1]:
+        raise ValueError(f"attention weights {list(weights.shape)} do not match cover {list(cover.shape)} "
+                         "(expected [..., r, p] and [..., p])")  # fmt: skip
+    total = cover.sum(-1, keepdim=True)  # [..., 1]
+    seen = total[..., 0] > 0  # [...]
+    if not bool(seen.any()):
+        return weights.new_zeros(())
+    target = (cover / total.clamp_min(1e-12))[..., None, :]  # [..., 1, p]
+    kl = (target * (torch.log(target.clamp_min(1e-12)) - torch.log(weights.clamp_min(1e-12)))).sum(-1)  # [..., r]
+    return kl.mean(-1)[seen].mean()
+
+
 def uss_loss(
     waypoints: torch.Tensor,
     waypoints_target: torch.Tensor,
@@ -79,15 +100,22 @@ def uss_loss(
     token_logits: torch.Tensor | None = None,
     token_cover: torch.Tensor | None = None,
     lambda_token: float = 0.0,
+    attention_weights: torch.Tensor | None = None,
+    lambda_attn: float = 0.0,
 ) -> LossTerms:
     """The total objective and its terms; pass wm_pred = wm_target = None when there is no world-model term,
-    and token_logits = token_cover = None (the paper's objective) unless the auxiliary token loss is on."""
+    and token_logits = token_cover = None (the paper's objective) unless the auxiliary token loss is on;
+    attention_weights [b, v, r, p] (with token_cover) turns on the auxiliary attention term."""
     wp = waypoint_loss(waypoints, waypoints_target)
     pres = presence_loss(presence_logits, visible)
     if (wm_pred is None) != (wm_target is None):
         raise ValueError("wm_pred, wm_target: give both or neither")
     wm = world_model_loss(wm_pred, wm_target, beta) if wm_pred is not None else wp.new_zeros(())
-    if (token_logits is None) != (token_cover is None):
-        raise ValueError("token_logits, token_cover: give both or neither")
+    if token_logits is not None and token_cover is None:
+        raise ValueError("token_cover: the token term needs the cover labels, got None")
     tok = target_token_loss(token_logits, token_cover) if token_logits is not None else wp.new_zeros(())
-    return LossTerms(wp + lambda_pres * pres + lambda_wm * wm + lambda_token * tok, wp, pres, wm, tok)
+    if attention_weights is not None and token_cover is None:
+        raise ValueError("attention_weights: the attention term needs token_cover, got None")
+    att = target_attention_loss(attention_weights, token_cover) if attention_weights is not None else wp.new_zeros(())
+    total = wp + lambda_pres * pres + lambda_wm * wm + lambda_token * tok + lambda_attn * att
+    return LossTerms(total, wp, pres, wm, tok, att)

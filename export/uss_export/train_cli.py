@@ -75,6 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lambda-token", type=float, default=None,
                    help="weight of the auxiliary per-token target loss, not the paper's (default: the config's; "
                         "0 = the paper's objective exactly)")
+    p.add_argument("--lambda-attn", type=float, default=None,
+                   help="weight of the auxiliary loss pointing one view-decoder attention head at the target, not "
+                        "the paper's (default: the config's; 0 = off)")
     p.add_argument("--vision-checkpoint", type=Path, default=None,
                    help="PE-Spatial checkpoint for the image encoder (a released one, or uss-pretrain-vision's)")
     p.add_argument("--init", type=Path, default=None,
@@ -118,6 +121,10 @@ def model_config(args: argparse.Namespace) -> USSConfig:
         if not args.lambda_token >= 0:
             raise ValueError(f"--lambda-token: expected >= 0, got {args.lambda_token}")
         changes["lambda_token"] = args.lambda_token
+    if args.lambda_attn is not None:
+        if not args.lambda_attn >= 0:
+            raise ValueError(f"--lambda-attn: expected >= 0, got {args.lambda_attn}")
+        changes["lambda_attn"] = args.lambda_attn
     return cfg.replace(**changes)
 
 
@@ -211,8 +218,8 @@ def run(args: argparse.Namespace) -> Path:
         given = [k for k, v in fixed.items() if v is not None]
         if given:
             raise ValueError(f"--init: {', '.join(given)} cannot change the architecture of {args.init}")
-        cfg = init.config.replace(**{k: v for k, v in (("lr", args.lr), ("backbone_lr_mult", args.backbone_lr_mult))
-                                     if v is not None})  # fmt: skip
+        optimisation = (("lr", args.lr), ("backbone_lr_mult", args.backbone_lr_mult), ("lambda_attn", args.lambda_attn))
+        cfg = init.config.replace(**{k: v for k, v in optimisation if v is not None})
     else:
         cfg = model_config(args)
 
@@ -258,7 +265,8 @@ def run(args: argparse.Namespace) -> Path:
         "recipe": recipe,
         "objective": {"lambda_pres": cfg.lambda_pres, "lambda_wm": cfg.lambda_wm if cfg.use_world_model else 0.0,
                       "ema_momentum": cfg.ema_momentum, "world_model": cfg.use_world_model,
-                      "memory_length": cfg.memory_length, "lambda_token": cfg.lambda_token},  # fmt: skip
+                      "memory_length": cfg.memory_length, "lambda_token": cfg.lambda_token,
+                      "lambda_attn": cfg.lambda_attn},  # fmt: skip
         "optimiser": {"lr": cfg.lr, "backbone_lr_mult": cfg.backbone_lr_mult, "weight_decay": cfg.weight_decay,
                       "grad_clip": cfg.grad_clip, "schedule": "cosine", "trainable_vision_blocks":
                       cfg.vision.trainable_blocks, "parameters": counts},  # fmt: skip
@@ -307,7 +315,7 @@ def run(args: argparse.Namespace) -> Path:
             row = {"step": step, "prompt": prompt_type, **out}
             history.append(row)
             log.write(json.dumps(row) + "\n")
-            for k in ("total", "waypoint", "presence", "world_model", "token"):
+            for k in ("total", "waypoint", "presence", "world_model", "token", "attention"):
                 smooth[k] = out[k] if k not in smooth else 0.98 * smooth[k] + 0.02 * out[k]
             bar.set_postfix({k[:5]: f"{v:.3f}" for k, v in smooth.items()} | {"lr": f"{out['lr']:.1e}"}, refresh=False)
             bar.update(1)

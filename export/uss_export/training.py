@@ -295,19 +295,33 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
     token_head = model.target_token_head
     if token_head is not None and batch.target_tokens is None:
         raise ValueError("target_tokens: required by the auxiliary token loss (lambda_token > 0), got None")
+    if cfg.lambda_attn > 0 and batch.target_tokens is None:
+        raise ValueError("target_tokens: required by the auxiliary attention loss (lambda_attn > 0), got None")
+    attended = [layer.cross_attn.attn for layer in model.representation.decoder.layers] if cfg.lambda_attn > 0 else []
     bank = TorchMemoryBank(cfg, b, like=tokens)
     if anchor is not None:
         bank.set_anchor(anchor)
-    states, presences, plans, memories, token_logits = [], [], [], [], []
+    states, presences, plans, memories, token_logits, attention = [], [], [], [], [], []
     for t in range(t_len):
         if t < k:  # context: the memory stores projected frame tokens, which do not depend on the memory
             bank.push(tokens[:, t])
             continue
         memory = bank.read()
-        out = model.sparse_state(
-            model.representation, tokens[:, t].reshape(b * v, p, c), prompt_tokens, prompt_mask, *memory, *geometry,
-            return_fused=token_head is not None,
-        )  # fmt: skip  # [b, v*q, c], [b, v] (, Z_f [b, v, p, c])
+        for attn in attended:
+            attn.keep_weights = True
+        try:
+            out = model.sparse_state(
+                model.representation, tokens[:, t].reshape(b * v, p, c), prompt_tokens, prompt_mask, *memory,
+                *geometry, return_fused=token_head is not None,
+            )  # fmt: skip  # [b, v*q, c], [b, v] (, Z_f [b, v, p, c])
+        finally:
+            for attn in attended:
+                attn.keep_weights = False
+        if attended:  # head 0 of every decoder layer, the K_q query rows (not the presence query's)
+            rows = [attn.weights[:, 0, : cfg.num_queries] for attn in attended]  # each [b*v, q, p]
+            attention.append(torch.cat(rows, dim=1).reshape(b, v, -1, p))  # [b, v, layers*q, p]
+            for attn in attended:
+                attn.weights = None
         state, presence = out[:2]
         if token_head is not None:
             token_logits.append(token_head(out[2])[..., 0])  # [b, v, p]
@@ -344,8 +358,10 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
         cfg.lambda_wm,
         cfg.smoothl1_beta,
         torch.stack(token_logits, dim=1) if token_logits else None,  # [b, steps, v, p]
-        batch.target_tokens[:, k:] if token_logits else None,
+        batch.target_tokens[:, k:] if (token_logits or attention) else None,
         cfg.lambda_token,
+        torch.stack(attention, dim=1) if attention else None,  # [b, steps, v, layers*q, p]
+        cfg.lambda_attn,
     )
 
 
