@@ -10,6 +10,7 @@ import torch
 from uss_export.losses import (
     presence_loss,
     target_attention_loss,
+    target_position_loss,
     target_token_loss,
     uss_loss,
     waypoint_loss,
@@ -79,7 +80,8 @@ def test_total_is_the_weighted_sum_and_terms_are_returned() -> None:
     assert terms.presence.item() == pytest.approx(math.log(2))
     assert terms.world_model.item() == pytest.approx(l_wm, rel=1e-5)
     assert terms.total.item() == pytest.approx(1.0 + 0.05 * math.log(2) + 0.2 * l_wm, rel=1e-6)
-    assert set(terms.as_floats()) == {"total", "waypoint", "presence", "world_model", "token", "attention"}
+    assert set(terms.as_floats()) == {"total", "waypoint", "presence", "world_model", "token", "attention",
+                                      "position"}
     assert terms.token.item() == 0.0  # the paper's objective: no auxiliary term
     no_wm = uss_loss(*wp, *pres, None, None, lambda_pres=0.05, lambda_wm=0.2, beta=1.0)
     assert no_wm.world_model.item() == 0.0
@@ -132,3 +134,22 @@ def test_attention_term_is_kl_to_the_normalised_cover_over_views_that_see_the_ta
         uss_loss(*wp, *pres, None, None, 0.05, 0.2, 1.0, None, None, attention_weights=uniform, lambda_attn=0.5)
     with pytest.raises(ValueError, match="do not match"):
         target_attention_loss(uniform[..., :3], cover)
+
+
+def test_position_term_counts_only_samples_that_see_the_target() -> None:
+    pred = torch.tensor([[2.0, 0.5], [1.0, -1.0], [9.0, 9.0]])
+    target = torch.tensor([[2.0, 0.0], [3.0, -1.0], [0.0, 0.0]])
+    seen = torch.tensor([True, True, False])  # the third sample's error is never counted
+    want = (0.5 * 0.5**2 + (2.0 - 0.5)) / 4  # SmoothL1 beta 1: 0.5 -> 0.125, 2.0 -> 1.5; mean over 2 x 2 values
+    assert target_position_loss(pred, target, seen, beta=1.0).item() == pytest.approx(want)
+    assert target_position_loss(pred, target, torch.zeros(3, dtype=torch.bool), beta=1.0).item() == 0.0
+    wp, pres = (torch.zeros(3, 2, 2), torch.ones(3, 2, 2)), torch.zeros(3, 2)
+    visible = torch.tensor([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
+    terms = uss_loss(*wp, pres, visible, None, None, 0.05, 0.2, 1.0, position=pred, position_target=target,
+                     lambda_pos=2.0)  # fmt: skip
+    assert terms.position.item() == pytest.approx(want)
+    assert terms.total.item() == pytest.approx(1.0 + 0.05 * math.log(2) + 2.0 * want, rel=1e-6)
+    with pytest.raises(ValueError, match="position, position_target"):
+        uss_loss(*wp, pres, visible, None, None, 0.05, 0.2, 1.0, position=pred, lambda_pos=2.0)
+    with pytest.raises(ValueError, match="seen"):
+        target_position_loss(pred, target, seen[:2], beta=1.0)

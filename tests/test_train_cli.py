@@ -157,17 +157,17 @@ def test_small_scale_recipe_with_a_pretrained_encoder(straight, sim_data, tmp_pa
     out = tmp_path / "small.pt"
     args = ["--data", str(sim_data), "--out", str(out), "--steps", "2", *FAST, "--vision-checkpoint", str(vision),
             "--trainable-blocks", "0", "--lambda-token", "1.0", "--planner-init", "xavier", "--petr-on-tokens",
-            "--context-frames", "1", "--lambda-attn", "0.5"]  # fmt: skip
+            "--context-frames", "1", "--lambda-attn", "0.5", "--lambda-pos", "1.0"]  # fmt: skip
     assert main(args) == 0
     ckpt = load_training_checkpoint(out)
     cfg = ckpt.config
     assert cfg.lambda_token == 1.0 and cfg.planner_init == "xavier" and cfg.petr_on_tokens and cfg.lambda_attn == 0.5
-    assert ckpt.meta["objective"]["lambda_attn"] == 0.5
+    assert ckpt.meta["objective"]["lambda_attn"] == 0.5 and cfg.lambda_pos == 1.0
     assert ckpt.meta["vision_checkpoint"] == "vision.pt" and ckpt.meta["recipe"]["context_frames"] == 1
     pretrained = torch.load(vision, weights_only=True)["state_dict"]
     torch.testing.assert_close(ckpt.model_state["vision.conv1.weight"], pretrained["visual.conv1.weight"])  # frozen
     history = [json.loads(line) for line in out.with_suffix(".history.jsonl").read_text().splitlines()]
-    assert all(h["token"] > 0 and h["attention"] > 0 for h in history)
+    assert all(h["token"] > 0 and h["attention"] > 0 and h["position"] > 0 for h in history)
     model, _ = build_model("tiny", checkpoint=str(out))
     assert model.target_token_head is not None  # trained with it; the export leaves it out:
     assert not any(n.startswith("target_token_head") for n, _ in model.inference_named_parameters())

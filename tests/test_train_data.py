@@ -210,6 +210,28 @@ def test_target_token_labels_cover_the_target_where_it_is_visible(store):
     np.testing.assert_array_equal(item["target_tokens"].numpy(), labels[frames])
 
 
+def test_target_positions_are_robot_frame_metres_that_project_into_the_prompt_box(store):
+    from uss_export.petr import quaternion_to_rotation
+
+    ep = store.episode(0)
+    t = ep["frames"].shape[0]
+    where = D.target_positions(ep, list(range(t)))  # [t, 2]
+    assert where.shape == (t, 2) and where.dtype == np.float32
+    world = np.linalg.norm(ep["target_pose"][:, :2] - ep["robot_pose"][:, :2], axis=-1)
+    np.testing.assert_allclose(np.linalg.norm(where, axis=-1), world, rtol=1e-5)  # a rotation keeps distances
+    # Frame 0: the target's floor point, lifted to 1 m, lands between the box prompt's left and right edges.
+    pose = ep["poses"][ep["prompt_view"]].astype(np.float64)
+    rotation = quaternion_to_rotation(torch.from_numpy(pose[3:])).numpy()  # camera -> robot
+    p_cam = rotation.T @ (np.array([where[0, 0], where[0, 1], 1.0]) - pose[:3])
+    fx, _, cx, _ = ep["intrinsics"][ep["prompt_view"]]
+    u = fx * p_cam[0] / p_cam[2] + cx
+    x1, _, x2, _ = ep["prompt_box"]
+    assert p_cam[2] > 0 and x1 <= u <= x2, (u, ep["prompt_box"])
+    item = D.WindowSampler(store, CFG, loss_steps=2).window(0, t - 2, "box")
+    frames, _ = D.window_frames(t - 2, 2, CFG.memory_length)
+    np.testing.assert_array_equal(item["target_position"].numpy(), where[frames])
+
+
 def test_context_frames_caps_the_memory_filling_frames(store):
     t = store.episode(0)["frames"].shape[0]
     sampler = D.WindowSampler(store, CFG, loss_steps=2, context_frames=1)

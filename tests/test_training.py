@@ -324,6 +324,26 @@ def test_attention_loss_steers_the_decoder_and_leaves_the_exported_attention_alo
     assert first.weights.shape == (2, cfg.decoder_heads, 3, 5)
 
 
+def test_position_loss_trains_a_head_on_the_view_states_that_is_not_exported() -> None:
+    cfg = SMALL.replace(lambda_pos=1.0)
+    model = build(cfg)
+    assert model.target_position_head is not None
+    assert not any(name.startswith("target_position_head") for name, _ in model.inference_named_parameters())
+    batch = make_batch(cfg)
+    b, t = batch["images"].shape[:2]
+    with pytest.raises(ValueError, match="target_position: required"):
+        tr.window_loss(model, batch)
+    where = torch.tensor([2.0, 0.5]).expand(b, t, 2)  # the target 2 m ahead, 0.5 m to the left
+    terms = tr.window_loss(model, dict(batch, target_position=where))
+    assert terms.position.item() > 0
+    terms.total.backward()
+    assert model.target_position_head.weight.grad.abs().sum() > 0
+    assert model.representation.decoder.layers[-1].cross_attn.attn.v.weight.grad.abs().sum() > 0  # S_t learns
+    with pytest.raises(ValueError, match="target_position"):
+        tr.window_loss(model, dict(batch, target_position=where[..., :1]))
+    assert build().target_position_head is None  # lambda_pos 0: nothing extra
+
+
 def test_token_loss_trains_a_head_that_is_not_exported() -> None:
     cfg = SMALL.replace(lambda_token=1.0)
     model = build(cfg)

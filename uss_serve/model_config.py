@@ -147,6 +147,10 @@ class USSConfig:
     # cross-attention at the target's tokens (same labels as the token loss; docs/ARCHITECTURE.md). Without
     # it the small runs' decoder attention stayed diffuse and the plans carried no bearing at all.
     lambda_attn: float = 0.0
+    # Not in the paper: weight of the auxiliary loss on a training-only linear head that reads the target's
+    # robot-frame position off the view states S_t (docs/ARCHITECTURE.md): it makes S_t carry where the target
+    # is, which the decoder's values otherwise wash out at small scale.
+    lambda_pos: float = 0.0
     # Planner Linear init: "trunc_normal" (std 0.02, the ViT/BERT convention for pretrained-scale runs) or
     # "xavier" (DETR's transformer init: attention starts far from uniform, so short from-scratch runs learn).
     planner_init: str = "trunc_normal"

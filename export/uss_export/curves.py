@@ -11,8 +11,8 @@ matplotlib.use("Agg")  # files only: training runs headless
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-TERMS = ("total", "waypoint", "presence", "world_model", "token", "attention", "lr")
-AUXILIARY = ("token", "attention")  # drawn only when logged and switched on (not all zero)
+TERMS = ("total", "waypoint", "presence", "world_model", "token", "attention", "position", "lr")
+AUXILIARY = ("token", "attention", "position")  # drawn only when logged and switched on (not all zero)
 
 
 def moving_average(values: np.ndarray, window: int) -> np.ndarray:

@@ -243,6 +243,7 @@ class WindowSampler:
             "poses": torch.from_numpy(ep["poses"].astype(np.float32)),  # [v, 7]
             "prompt_view": torch.tensor(int(ep["prompt_view"]), dtype=torch.int64),
             "target_tokens": torch.from_numpy(target_token_labels(ep, frames_idx, cfg)),  # [t, v, p]
+            "target_position": torch.from_numpy(target_positions(ep, frames_idx)),  # [t, 2] metres, robot frame
             "context_frames": context,
         }
         if prompt_type == "text":
@@ -264,6 +265,17 @@ def normalised_images(frames: np.ndarray, cfg: USSConfig) -> torch.Tensor:
     mean = torch.tensor(cfg.image_mean).view(1, 1, 3, 1, 1)
     std = torch.tensor(cfg.image_std).view(1, 1, 3, 1, 1)
     return (torch.from_numpy(frames).permute(0, 1, 4, 2, 3).float() / 255.0 - mean) / std
+
+
+def target_positions(ep: dict, frames_idx: list[int]) -> np.ndarray:
+    """The target's floor position in each frame's robot frame (+x forward, +y left, metres): f32 [t, 2].
+
+    From the stored world poses; the label of the auxiliary position loss (docs/ARCHITECTURE.md).
+    """
+    robot = ep["robot_pose"][frames_idx].astype(np.float64)  # [t, 3] world (x, y, yaw)
+    offset = ep["target_pose"][frames_idx, :2].astype(np.float64) - robot[:, :2]  # [t, 2] world
+    c, s = np.cos(robot[:, 2]), np.sin(robot[:, 2])
+    return np.stack([c * offset[:, 0] + s * offset[:, 1], -s * offset[:, 0] + c * offset[:, 1]], -1).astype(np.float32)
 
 
 def target_token_labels(ep: dict, frames_idx: list[int], cfg: USSConfig) -> np.ndarray:
@@ -314,7 +326,7 @@ def model_mask(mask: np.ndarray, size: int) -> np.ndarray:
     return (resized >= 128).astype(np.float32)[None]
 
 
-_PER_FRAME = ("images", "waypoints", "visibility", "target_tokens")  # window keys with a time axis
+_PER_FRAME = ("images", "waypoints", "visibility", "target_tokens", "target_position")  # window keys with a time axis
 
 
 def collate(items: list[dict], prompt_type: str) -> WindowBatch:

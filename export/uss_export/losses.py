@@ -25,6 +25,7 @@ class LossTerms(NamedTuple):
     world_model: torch.Tensor  # zero when the world model is off or the window has no next frame
     token: torch.Tensor  # auxiliary target-token term (not the paper's); zero when lambda_token is 0
     attention: torch.Tensor  # auxiliary decoder-attention term (not the paper's); zero when lambda_attn is 0
+    position: torch.Tensor  # auxiliary target-position term (not the paper's); zero when lambda_pos is 0
 
     def as_floats(self) -> dict[str, float]:
         return {name: float(value.detach()) for name, value in self._asdict().items()}
@@ -87,6 +88,18 @@ def target_attention_loss(weights: torch.Tensor, cover: torch.Tensor) -> torch.T
     return kl.mean(-1)[seen].mean()
 
 
+def target_position_loss(pred: torch.Tensor, target: torch.Tensor, seen: torch.Tensor, beta: float) -> torch.Tensor:
+    """pred, target [b, 2] (robot-frame x, y metres), seen [b] bool (target visible in some view) -> scalar
+    SmoothL1_beta over both axes, mean over the samples that see the target (zero when none does). Not the
+    paper's: the auxiliary term of docs/ARCHITECTURE.md, "Training at small scale"."""
+    _same_shape("target position", pred, target)
+    if seen.shape != pred.shape[:1]:
+        raise ValueError(f"seen: expected shape [{pred.shape[0]}], got {list(seen.shape)}")
+    if not bool(seen.any()):
+        return pred.new_zeros(())
+    return F.smooth_l1_loss(pred[seen], target[seen], beta=beta)
+
+
 def uss_loss(
     waypoints: torch.Tensor,
     waypoints_target: torch.Tensor,
@@ -102,10 +115,15 @@ def uss_loss(
     lambda_token: float = 0.0,
     attention_weights: torch.Tensor | None = None,
     lambda_attn: float = 0.0,
+    position: torch.Tensor | None = None,
+    position_target: torch.Tensor | None = None,
+    lambda_pos: float = 0.0,
 ) -> LossTerms:
     """The total objective and its terms; pass wm_pred = wm_target = None when there is no world-model term,
     and token_logits = token_cover = None (the paper's objective) unless the auxiliary token loss is on;
-    attention_weights [b, v, r, p] (with token_cover) turns on the auxiliary attention term."""
+    attention_weights [b, v, r, p] (with token_cover) turns on the auxiliary attention term, and position
+    [b, 2] with position_target [b, 2] (robot-frame metres) the position term, over the samples with a visible
+    target (`visible` [b, v])."""
     wp = waypoint_loss(waypoints, waypoints_target)
     pres = presence_loss(presence_logits, visible)
     if (wm_pred is None) != (wm_target is None):
@@ -117,5 +135,9 @@ def uss_loss(
     if attention_weights is not None and token_cover is None:
         raise ValueError("attention_weights: the attention term needs token_cover, got None")
     att = target_attention_loss(attention_weights, token_cover) if attention_weights is not None else wp.new_zeros(())
-    total = wp + lambda_pres * pres + lambda_wm * wm + lambda_token * tok + lambda_attn * att
-    return LossTerms(total, wp, pres, wm, tok, att)
+    if (position is None) != (position_target is None):
+        raise ValueError("position, position_target: give both or neither")
+    pos = (target_position_loss(position, position_target, visible.bool().any(-1), beta) if position is not None
+           else wp.new_zeros(()))  # fmt: skip
+    total = wp + lambda_pres * pres + lambda_wm * wm + lambda_token * tok + lambda_attn * att + lambda_pos * pos
+    return LossTerms(total, wp, pres, wm, tok, att, pos)

@@ -114,6 +114,9 @@ class USS(nn.Module):
         # Training-only: per-token "is this the prompted target" logit on Z_f (the auxiliary loss of
         # docs/ARCHITECTURE.md, "Training at small scale"); absent when lambda_token is 0, never exported.
         self.target_token_head = nn.Linear(cfg.dim, 1) if cfg.lambda_token > 0 else None
+        # Training-only too: the target's robot-frame (x, y) in metres read off S_t (lambda_pos), never exported.
+        state_width = cfg.views * cfg.num_queries * cfg.dim
+        self.target_position_head = nn.Linear(state_width, 2) if cfg.lambda_pos > 0 else None
         self._init_planner_weights()
         self.ema_pathway = make_ema_copy(self.representation) if cfg.use_world_model else None
 
@@ -128,7 +131,7 @@ class USS(nn.Module):
         The PE towers are left to pe.py's init and the released checkpoints.
         """
         planner = [self.representation, self.prompts, self.waypoint_head]
-        planner += [m for m in (self.world_model, self.target_token_head) if m is not None]
+        planner += [m for m in (self.world_model, self.target_token_head, self.target_position_head) if m is not None]
         for part in planner:
             for module in part.modules():
                 if isinstance(module, nn.Linear):

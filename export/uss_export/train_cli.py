@@ -78,6 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lambda-attn", type=float, default=None,
                    help="weight of the auxiliary loss pointing one view-decoder attention head at the target, not "
                         "the paper's (default: the config's; 0 = off)")
+    p.add_argument("--lambda-pos", type=float, default=None,
+                   help="weight of the auxiliary loss reading the target's robot-frame position off the view states, "
+                        "not the paper's (default: the config's; 0 = off)")
     p.add_argument("--vision-checkpoint", type=Path, default=None,
                    help="PE-Spatial checkpoint for the image encoder (a released one, or uss-pretrain-vision's)")
     p.add_argument("--init", type=Path, default=None,
@@ -125,6 +128,10 @@ def model_config(args: argparse.Namespace) -> USSConfig:
         if not args.lambda_attn >= 0:
             raise ValueError(f"--lambda-attn: expected >= 0, got {args.lambda_attn}")
         changes["lambda_attn"] = args.lambda_attn
+    if args.lambda_pos is not None:
+        if not args.lambda_pos >= 0:
+            raise ValueError(f"--lambda-pos: expected >= 0, got {args.lambda_pos}")
+        changes["lambda_pos"] = args.lambda_pos
     return cfg.replace(**changes)
 
 
@@ -214,6 +221,7 @@ def run(args: argparse.Namespace) -> Path:
         # The architecture is the initial weights'; only the optimisation may change (e.g. a lower lr).
         fixed = {"--trainable-blocks": args.trainable_blocks, "--memory-length": args.memory_length,
                  "--no-world-model": args.no_world_model or None, "--lambda-token": args.lambda_token,
+                 "--lambda-pos": args.lambda_pos,
                  "--planner-init": args.planner_init, "--petr-on-tokens": args.petr_on_tokens or None}  # fmt: skip
         given = [k for k, v in fixed.items() if v is not None]
         if given:
@@ -266,7 +274,7 @@ def run(args: argparse.Namespace) -> Path:
         "objective": {"lambda_pres": cfg.lambda_pres, "lambda_wm": cfg.lambda_wm if cfg.use_world_model else 0.0,
                       "ema_momentum": cfg.ema_momentum, "world_model": cfg.use_world_model,
                       "memory_length": cfg.memory_length, "lambda_token": cfg.lambda_token,
-                      "lambda_attn": cfg.lambda_attn},  # fmt: skip
+                      "lambda_attn": cfg.lambda_attn, "lambda_pos": cfg.lambda_pos},  # fmt: skip
         "optimiser": {"lr": cfg.lr, "backbone_lr_mult": cfg.backbone_lr_mult, "weight_decay": cfg.weight_decay,
                       "grad_clip": cfg.grad_clip, "schedule": "cosine", "trainable_vision_blocks":
                       cfg.vision.trainable_blocks, "parameters": counts},  # fmt: skip
@@ -315,7 +323,7 @@ def run(args: argparse.Namespace) -> Path:
             row = {"step": step, "prompt": prompt_type, **out}
             history.append(row)
             log.write(json.dumps(row) + "\n")
-            for k in ("total", "waypoint", "presence", "world_model", "token", "attention"):
+            for k in ("total", "waypoint", "presence", "world_model", "token", "attention", "position"):
                 smooth[k] = out[k] if k not in smooth else 0.98 * smooth[k] + 0.02 * out[k]
             bar.set_postfix({k[:5]: f"{v:.3f}" for k, v in smooth.items()} | {"lr": f"{out['lr']:.1e}"}, refresh=False)
             bar.update(1)

@@ -58,6 +58,9 @@ class WindowBatch:
     # [b, t, v, p] share of each token's patch covered by the target (data.target_token_labels), for the
     # auxiliary token loss; required when the model has a target_token_head, ignored otherwise.
     target_tokens: torch.Tensor | None = None
+    # [b, t, 2] the target's robot-frame (x, y) metres per frame (data.target_positions), for the auxiliary
+    # position loss; required when the model has a target_position_head, ignored otherwise.
+    target_position: torch.Tensor | None = None
 
     def validate(self, cfg: USSConfig) -> None:
         if self.images.dim() != 6:
@@ -79,6 +82,8 @@ class WindowBatch:
             raise ValueError(f"prompt_type: expected one of {PROMPT_TYPES}, got {self.prompt_type!r}")
         if self.target_tokens is not None:
             check_input("target_tokens", self.target_tokens, (b, t, v, cfg.num_tokens))
+        if self.target_position is not None:
+            check_input("target_position", self.target_position, (b, t, 2))
         if self.prompt_view is not None:
             check_input("prompt_view", self.prompt_view, (b,), torch.int64)
             if bool(((self.prompt_view < 0) | (self.prompt_view >= v)).any()):
@@ -297,11 +302,14 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
         raise ValueError("target_tokens: required by the auxiliary token loss (lambda_token > 0), got None")
     if cfg.lambda_attn > 0 and batch.target_tokens is None:
         raise ValueError("target_tokens: required by the auxiliary attention loss (lambda_attn > 0), got None")
+    position_head = model.target_position_head
+    if position_head is not None and batch.target_position is None:
+        raise ValueError("target_position: required by the auxiliary position loss (lambda_pos > 0), got None")
     attended = [layer.cross_attn.attn for layer in model.representation.decoder.layers] if cfg.lambda_attn > 0 else []
     bank = TorchMemoryBank(cfg, b, like=tokens)
     if anchor is not None:
         bank.set_anchor(anchor)
-    states, presences, plans, memories, token_logits, attention = [], [], [], [], [], []
+    states, presences, plans, memories, token_logits, attention, positions = [], [], [], [], [], [], []
     for t in range(t_len):
         if t < k:  # context: the memory stores projected frame tokens, which do not depend on the memory
             bank.push(tokens[:, t])
@@ -326,6 +334,8 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
         if token_head is not None:
             token_logits.append(token_head(out[2])[..., 0])  # [b, v, p]
         plans.append(model.waypoint_head(state))  # [b, m, 2]
+        if position_head is not None:
+            positions.append(position_head(state.flatten(1)))  # [b, 2]
         states.append(state)
         presences.append(presence)
         memories.append(memory)
@@ -362,6 +372,9 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
         cfg.lambda_token,
         torch.stack(attention, dim=1) if attention else None,  # [b, steps, v, layers*q, p]
         cfg.lambda_attn,
+        torch.stack(positions, dim=1).flatten(0, 1) if positions else None,  # [b*steps, 2]
+        batch.target_position[:, k:].flatten(0, 1) if positions else None,
+        cfg.lambda_pos,
     )
 
 
