@@ -28,6 +28,23 @@ def test_csrt_baseline_runs_on_a_box(tmp_path):
     assert json.loads((tmp_path / "csrt.json").read_text())["episodes"][0]["steps"] <= 10
 
 
+def test_compare_teacher_measures_commands_against_the_teachers(tmp_path, capsys):
+    """The teacher agrees with itself exactly; standing still differs by the teacher's own mean speed."""
+    for policy in ("teacher", "still"):
+        rc = main(["--policy", policy, "--split", "stt", "--prompt", "text", "--episodes", "1", "--max-steps", "15",
+                   "--table", str(tmp_path / policy), "--compare-teacher", "--no-progress"])  # fmt: skip
+        assert rc == 0
+    assert "Commands against the teacher's" in capsys.readouterr().out
+    same = json.loads((tmp_path / "teacher.json").read_text())["teacher_agreement"]
+    still = json.loads((tmp_path / "still.json").read_text())["teacher_agreement"]
+    for axis in ("vx", "vy", "yaw_rate"):
+        assert same[axis]["mean_abs_diff"] == pytest.approx(0.0, abs=1e-9)
+        assert same[axis]["policy_mean"] == pytest.approx(same[axis]["teacher_mean"])
+        assert still[axis]["policy_mean"] == 0.0 and still[axis]["corr"] is None  # a constant has no correlation
+    assert still["vx"]["mean_abs_diff"] > 0.05  # the teacher walks off after the target; standing still does not
+    assert "teacher_agreement" not in json.loads((tmp_path / "teacher.json").read_text())["episodes"][0]
+
+
 def test_bad_arguments_are_refused(capsys):
     with pytest.raises(SystemExit) as exc:
         main(["--split", "stt"])

@@ -11,6 +11,7 @@ import sys
 
 from uss_client import protocol as P
 
+from .agreement import CommandAgreement
 from .episodes import MAX_STEPS, SPLITS
 from .evaluate import format_table, run_split, write_report
 from .metrics import aggregate
@@ -51,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--token", default=None, help="bearer token of the server, if it needs one")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for a server reply")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--compare-teacher", action="store_true",
+                   help="at every step also plan with the teacher and report how the policy's commands differ "
+                        "(per axis: means, mean absolute difference, correlation)")  # fmt: skip
     return p
 
 
@@ -91,10 +95,12 @@ def main(argv: list[str] | None = None) -> int:
         max_steps=args.max_steps,
         render_frames=policy_name in ("server", "csrt") or bool(args.video),
     )
+    agreement = CommandAgreement() if args.compare_teacher else None
     try:
         results = run_split(
-            robot, policy, args.split, args.prompt, args.episodes, args.seed, args.video, progress=not args.no_progress
-        )
+            robot, policy, args.split, args.prompt, args.episodes, args.seed, args.video,
+            progress=not args.no_progress, agreement=agreement,
+        )  # fmt: skip
     except (OSError, TimeoutError) as exc:
         print(f"uss-eval: error: cannot reach the server at {args.server}: {exc}", file=sys.stderr)
         return 2
@@ -104,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         robot.close()
     metrics = aggregate(results)
-    table = format_table(results, metrics, policy_name, args.split, args.prompt, args.views)
+    table = format_table(results, metrics, policy_name, args.split, args.prompt, args.views, agreement)
     print(table)
     md, js = write_report(
         args.table or f"eval_{policy_name}_{args.split}_{args.prompt}",
@@ -114,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         args.split,
         args.prompt,
         args.views,
+        agreement,
     )
     print(
         f"SR {metrics.sr:.1f}  TR {metrics.tr:.1f}  CR {metrics.cr:.1f}  ({metrics.episodes} episodes); "

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from .agreement import CommandAgreement
 from .metrics import EpisodeResult, SplitMetrics, aggregate
 from .policies import Policy
 from .sim_robot import SimRobot
@@ -19,7 +20,13 @@ from .video import VideoRecorder
 
 
 def run_episode(
-    robot: SimRobot, policy: Policy, seed: int, split: str, prompt: str, recorder: VideoRecorder | None = None
+    robot: SimRobot,
+    policy: Policy,
+    seed: int,
+    split: str,
+    prompt: str,
+    recorder: VideoRecorder | None = None,
+    agreement: CommandAgreement | None = None,
 ) -> EpisodeResult:
     robot.reset(seed, split)
     policy.start(robot, prompt)
@@ -28,6 +35,8 @@ def run_episode(
             action = policy.act(robot)
             if recorder is not None:
                 recorder.add(robot, action)
+            if agreement is not None:
+                agreement.add(robot, action.command)
             robot.apply(*action.command)
         if recorder is not None:
             recorder.add(robot, None)
@@ -45,15 +54,17 @@ def run_split(
     seed: int,
     video: str | Path | None = None,
     progress: bool = True,
+    agreement: CommandAgreement | None = None,
 ) -> list[EpisodeResult]:
-    """Run `episodes` episodes; the first one is recorded to `video` when given."""
+    """Run `episodes` episodes; the first one is recorded to `video` when given; every step's command is
+    compared with the teacher's when `agreement` is given."""
     if not (isinstance(episodes, int) and episodes > 0):
         raise ValueError(f"episodes must be a positive int, got {episodes!r}")
     results = []
     bar = tqdm(range(episodes), desc=f"{policy.name} {split}/{prompt}", unit="ep", disable=not progress)
     for i in bar:
         recorder = VideoRecorder(prompt, policy.name) if video is not None and i == 0 else None
-        r = run_episode(robot, policy, seed + i, split, prompt, recorder)
+        r = run_episode(robot, policy, seed + i, split, prompt, recorder, agreement)
         if recorder is not None:
             recorder.write(video)
         results.append(r)
@@ -63,7 +74,13 @@ def run_split(
 
 
 def format_table(
-    results: list[EpisodeResult], metrics: SplitMetrics, policy: str, split: str, prompt: str, views: int
+    results: list[EpisodeResult],
+    metrics: SplitMetrics,
+    policy: str,
+    split: str,
+    prompt: str,
+    views: int,
+    agreement: CommandAgreement | None = None,
 ) -> str:
     """A markdown report: the split's SR/TR/CR and one row per episode."""
     lines = [
@@ -81,6 +98,8 @@ def format_table(
     ]
     for r in results:
         lines.append(f"| {r.seed} | {r.outcome} | {r.steps} | {r.following_steps} | {100 * r.tracking_rate:.1f} |")
+    if agreement is not None and agreement.steps:
+        lines += ["", agreement.format().rstrip("\n")]
     return "\n".join(lines) + "\n"
 
 
@@ -92,12 +111,13 @@ def write_report(
     split: str,
     prompt: str,
     views: int,
+    agreement: CommandAgreement | None = None,
 ) -> tuple[Path, Path]:
     """Write NAME.md (the table) and NAME.json (the same numbers, machine-readable)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     md = path.with_suffix(".md")
-    md.write_text(format_table(results, metrics, policy, split, prompt, views))
+    md.write_text(format_table(results, metrics, policy, split, prompt, views, agreement))
     js = path.with_suffix(".json")
     js.write_text(
         json.dumps(
@@ -108,6 +128,7 @@ def write_report(
                 "views": views,
                 "metrics": asdict(metrics),
                 "episodes": [asdict(r) for r in results],
+                **({"teacher_agreement": agreement.summary()} if agreement is not None and agreement.steps else {}),
             },
             indent=1,
         )

@@ -1,0 +1,69 @@
+"""How a policy's commands compare with the teacher's, step by step along the policy's own trajectory.
+
+SR/TR say *that* a policy loses the target; this says *how*: at every executed step the teacher plans from
+the same state, and both commands (robot frame; vx, vy m/s, yaw rate rad/s) are clamped by the base's
+limits before they are compared, so a teacher asking for 4 rad/s counts as the 1 rad/s the base can do.
+Per axis: the mean of each, the mean absolute difference and their correlation over all steps of a run.
+(Session 3 found this way that a trained tiny model never turned: mean yaw rate 0.00 against the teacher's
+0.47 rad/s, docs/ARCHITECTURE.md.)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .control import waypoints_to_velocity
+from .sim_robot import RobotLimits, SimRobot
+from .teacher import Teacher
+
+AXES = ("vx", "vy", "yaw_rate")  # robot frame: m/s forward, m/s left, rad/s counter-clockwise
+
+
+@dataclass
+class CommandAgreement:
+    teacher: Teacher = field(default_factory=Teacher)
+    limits: RobotLimits = field(default_factory=RobotLimits)
+    policy_commands: list[np.ndarray] = field(default_factory=list)
+    teacher_commands: list[np.ndarray] = field(default_factory=list)
+
+    def add(self, robot: SimRobot, command: tuple[float, float, float]) -> None:
+        """Record the policy's `command` for the robot's current state beside the teacher's for that state."""
+        plan = self.teacher.plan(robot.world)
+        wanted = waypoints_to_velocity(plan.waypoints, self.teacher.waypoint_dt)
+        self.policy_commands.append(self.limits.clamp(*command)[0])
+        self.teacher_commands.append(self.limits.clamp(*wanted)[0])
+
+    @property
+    def steps(self) -> int:
+        return len(self.policy_commands)
+
+    def summary(self) -> dict[str, dict[str, float | None]]:
+        """Per axis: policy_mean, teacher_mean, mean_abs_diff, corr (None where either side is constant)."""
+        if not self.steps:
+            raise ValueError("no steps recorded: run at least one step with the agreement attached")
+        ours, theirs = np.array(self.policy_commands), np.array(self.teacher_commands)  # [steps, 3]
+        out = {}
+        for i, axis in enumerate(AXES):
+            a, b = ours[:, i], theirs[:, i]
+            corr = float(np.corrcoef(a, b)[0, 1]) if a.std() > 1e-9 and b.std() > 1e-9 else None
+            out[axis] = {"policy_mean": float(a.mean()), "teacher_mean": float(b.mean()),
+                         "mean_abs_diff": float(np.abs(a - b).mean()), "corr": corr}  # fmt: skip
+        return out
+
+    def format(self) -> str:
+        """A markdown table of `summary()`."""
+        lines = [
+            f"Commands against the teacher's from the same states ({self.steps} steps, both clamped by the base's "
+            "limits):",
+            "",
+            "| axis | policy mean | teacher mean | mean abs diff | correlation |",
+            "| --- | ---: | ---: | ---: | ---: |",
+        ]
+        units = {"vx": "m/s", "vy": "m/s", "yaw_rate": "rad/s"}
+        for axis, s in self.summary().items():
+            corr = "—" if s["corr"] is None else f"{s['corr']:.2f}"
+            lines.append(f"| {axis} ({units[axis]}) | {s['policy_mean']:.3f} | {s['teacher_mean']:.3f} "
+                         f"| {s['mean_abs_diff']:.3f} | {corr} |")  # fmt: skip
+        return "\n".join(lines) + "\n"
