@@ -41,6 +41,7 @@ def test_compare_teacher_measures_commands_against_the_teachers(tmp_path, capsys
         assert same[axis]["mean_abs_diff"] == pytest.approx(0.0, abs=1e-9)
         assert same[axis]["policy_mean"] == pytest.approx(same[axis]["teacher_mean"])
         assert still[axis]["policy_mean"] == 0.0 and still[axis]["corr"] is None  # a constant has no correlation
+        assert still[axis]["mean_abs_diff"] == pytest.approx(still[axis]["teacher_mean_abs"])
     assert still["vx"]["mean_abs_diff"] > 0.05  # the teacher walks off after the target; standing still does not
     assert "teacher_agreement" not in json.loads((tmp_path / "teacher.json").read_text())["episodes"][0]
 

@@ -3,7 +3,8 @@
 SR/TR say *that* a policy loses the target; this says *how*: at every executed step the teacher plans from
 the same state, and both commands (robot frame; vx, vy m/s, yaw rate rad/s) are clamped by the base's
 limits before they are compared, so a teacher asking for 4 rad/s counts as the 1 rad/s the base can do.
-Per axis: the mean of each, the mean absolute difference and their correlation over all steps of a run.
+Per axis: the mean and the mean magnitude of each, the mean absolute difference and their correlation over
+all steps of a run.
 (Session 3 found this way that a trained tiny model never turned: mean yaw rate 0.00 against the teacher's
 0.47 rad/s, docs/ARCHITECTURE.md.)
 """
@@ -40,7 +41,8 @@ class CommandAgreement:
         return len(self.policy_commands)
 
     def summary(self) -> dict[str, dict[str, float | None]]:
-        """Per axis: policy_mean, teacher_mean, mean_abs_diff, corr (None where either side is constant)."""
+        """Per axis: policy_mean, teacher_mean, policy_mean_abs, teacher_mean_abs, mean_abs_diff, corr (None
+        where either side is constant)."""
         if not self.steps:
             raise ValueError("no steps recorded: run at least one step with the agreement attached")
         ours, theirs = np.array(self.policy_commands), np.array(self.teacher_commands)  # [steps, 3]
@@ -49,6 +51,7 @@ class CommandAgreement:
             a, b = ours[:, i], theirs[:, i]
             corr = float(np.corrcoef(a, b)[0, 1]) if a.std() > 1e-9 and b.std() > 1e-9 else None
             out[axis] = {"policy_mean": float(a.mean()), "teacher_mean": float(b.mean()),
+                         "policy_mean_abs": float(np.abs(a).mean()), "teacher_mean_abs": float(np.abs(b).mean()),
                          "mean_abs_diff": float(np.abs(a - b).mean()), "corr": corr}  # fmt: skip
         return out
 
@@ -58,12 +61,13 @@ class CommandAgreement:
             f"Commands against the teacher's from the same states ({self.steps} steps, both clamped by the base's "
             "limits):",
             "",
-            "| axis | policy mean | teacher mean | mean abs diff | correlation |",
-            "| --- | ---: | ---: | ---: | ---: |",
+            "| axis | policy mean | teacher mean | policy mean abs | teacher mean abs | mean abs diff | correlation |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
         units = {"vx": "m/s", "vy": "m/s", "yaw_rate": "rad/s"}
         for axis, s in self.summary().items():
             corr = "—" if s["corr"] is None else f"{s['corr']:.2f}"
             lines.append(f"| {axis} ({units[axis]}) | {s['policy_mean']:.3f} | {s['teacher_mean']:.3f} "
+                         f"| {s['policy_mean_abs']:.3f} | {s['teacher_mean_abs']:.3f} "
                          f"| {s['mean_abs_diff']:.3f} | {corr} |")  # fmt: skip
         return "\n".join(lines) + "\n"
