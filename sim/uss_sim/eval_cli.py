@@ -13,7 +13,7 @@ from uss_client import protocol as P
 
 from .agreement import CommandAgreement
 from .episodes import MAX_STEPS, SPLITS
-from .evaluate import format_table, run_split, write_report
+from .evaluate import EvalReport, run_split
 from .metrics import aggregate
 from .policies import POLICIES, make_policy
 from .sim_robot import SimRobot
@@ -110,18 +110,9 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         robot.close()
     metrics = aggregate(results)
-    table = format_table(results, metrics, policy_name, args.split, args.prompt, args.views, agreement)
-    print(table)
-    md, js = write_report(
-        args.table or f"eval_{policy_name}_{args.split}_{args.prompt}",
-        results,
-        metrics,
-        policy_name,
-        args.split,
-        args.prompt,
-        args.views,
-        agreement,
-    )
+    report = EvalReport(results, metrics, policy_name, args.split, args.prompt, args.views, agreement)
+    print(report.table())
+    md, js = report.write(args.table or f"eval_{policy_name}_{args.split}_{args.prompt}")
     print(
         f"SR {metrics.sr:.1f}  TR {metrics.tr:.1f}  CR {metrics.cr:.1f}  ({metrics.episodes} episodes); "
         f"table: {md}, {js}" + (f"; video: {args.video}" if args.video else "")

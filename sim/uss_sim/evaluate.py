@@ -7,7 +7,7 @@ Episode i of a run with seed S is episode seed S + i of the split, so a run is d
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from tqdm import tqdm
@@ -73,64 +73,56 @@ def run_split(
     return results
 
 
-def format_table(
-    results: list[EpisodeResult],
-    metrics: SplitMetrics,
-    policy: str,
-    split: str,
-    prompt: str,
-    views: int,
-    agreement: CommandAgreement | None = None,
-) -> str:
-    """A markdown report: the split's SR/TR/CR and one row per episode."""
-    lines = [
-        f"# uss-eval: {policy} on {split.upper()} with {prompt} prompts ({views} view{'s' if views > 1 else ''})",
-        "",
-        "| split | prompt | policy | episodes | SR % | TR % | CR % |",
-        "| --- | --- | --- | ---: | ---: | ---: | ---: |",
-        f"| {split} | {prompt} | {policy} | {metrics.episodes} "
-        f"| {metrics.sr:.1f} | {metrics.tr:.1f} | {metrics.cr:.1f} |",
-        "",
-        "outcomes: " + ", ".join(f"{k} {v}" for k, v in metrics.outcomes.items()),
-        "",
-        "| episode seed | outcome | steps | following steps | TR % |",
-        "| ---: | --- | ---: | ---: | ---: |",
-    ]
-    for r in results:
-        lines.append(f"| {r.seed} | {r.outcome} | {r.steps} | {r.following_steps} | {100 * r.tracking_rate:.1f} |")
-    if agreement is not None and agreement.steps:
-        lines += ["", agreement.format().rstrip("\n")]
-    return "\n".join(lines) + "\n"
+@dataclass
+class EvalReport:
+    """One uss-eval run's results and what it ran: rendered as a markdown table and written as NAME.md/.json."""
 
+    results: list[EpisodeResult]
+    metrics: SplitMetrics
+    policy: str
+    split: str
+    prompt: str
+    views: int
+    agreement: CommandAgreement | None = None  # with --compare-teacher
 
-def write_report(
-    path: str | Path,
-    results: list[EpisodeResult],
-    metrics: SplitMetrics,
-    policy: str,
-    split: str,
-    prompt: str,
-    views: int,
-    agreement: CommandAgreement | None = None,
-) -> tuple[Path, Path]:
-    """Write NAME.md (the table) and NAME.json (the same numbers, machine-readable)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    md = path.with_suffix(".md")
-    md.write_text(format_table(results, metrics, policy, split, prompt, views, agreement))
-    js = path.with_suffix(".json")
-    js.write_text(
-        json.dumps(
-            {
-                "policy": policy,
-                "split": split,
-                "prompt": prompt,
-                "views": views,
-                "metrics": asdict(metrics),
-                "episodes": [asdict(r) for r in results],
-                **({"teacher_agreement": agreement.summary()} if agreement is not None and agreement.steps else {}),
-            },
-            indent=1,
-        )
-    )
-    return md, js
+    def table(self) -> str:
+        """A markdown report: the split's SR/TR/CR, one row per episode, and the command agreement if any."""
+        m, views = self.metrics, self.views
+        lines = [
+            f"# uss-eval: {self.policy} on {self.split.upper()} with {self.prompt} prompts "
+            f"({views} view{'s' if views > 1 else ''})",
+            "",
+            "| split | prompt | policy | episodes | SR % | TR % | CR % |",
+            "| --- | --- | --- | ---: | ---: | ---: | ---: |",
+            f"| {self.split} | {self.prompt} | {self.policy} | {m.episodes} | {m.sr:.1f} | {m.tr:.1f} | {m.cr:.1f} |",
+            "",
+            "outcomes: " + ", ".join(f"{k} {v}" for k, v in m.outcomes.items()),
+            "",
+            "| episode seed | outcome | steps | following steps | TR % |",
+            "| ---: | --- | ---: | ---: | ---: |",
+        ]
+        for r in self.results:
+            lines.append(f"| {r.seed} | {r.outcome} | {r.steps} | {r.following_steps} | {100 * r.tracking_rate:.1f} |")
+        if self.agreement is not None and self.agreement.steps:
+            lines += ["", self.agreement.format().rstrip("\n")]
+        return "\n".join(lines) + "\n"
+
+    def write(self, path: str | Path) -> tuple[Path, Path]:
+        """Write NAME.md (the table) and NAME.json (the same numbers, machine-readable)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        md = path.with_suffix(".md")
+        md.write_text(self.table())
+        js = path.with_suffix(".json")
+        report = {
+            "policy": self.policy,
+            "split": self.split,
+            "prompt": self.prompt,
+            "views": self.views,
+            "metrics": asdict(self.metrics),
+            "episodes": [asdict(r) for r in self.results],
+        }
+        if self.agreement is not None and self.agreement.steps:
+            report["teacher_agreement"] = self.agreement.summary()
+        js.write_text(json.dumps(report, indent=1))
+        return md, js
