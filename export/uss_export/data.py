@@ -273,9 +273,16 @@ def target_positions(ep: dict, frames_idx: list[int]) -> np.ndarray:
     From the stored world poses; the label of the auxiliary position loss (docs/ARCHITECTURE.md).
     """
     robot = ep["robot_pose"][frames_idx].astype(np.float64)  # [t, 3] world (x, y, yaw)
-    offset = ep["target_pose"][frames_idx, :2].astype(np.float64) - robot[:, :2]  # [t, 2] world
-    c, s = np.cos(robot[:, 2]), np.sin(robot[:, 2])
-    return np.stack([c * offset[:, 0] + s * offset[:, 1], -s * offset[:, 0] + c * offset[:, 1]], -1).astype(np.float32)
+    target = ep["target_pose"][frames_idx, None, :2].astype(np.float64)  # [t, 1, 2] world
+    return world_to_robot_xy(robot, target)[:, 0].astype(np.float32)
+
+
+def world_to_robot_xy(robot: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """World floor points [t, k, 2] -> each frame's robot frame (+x forward, +y left), metres, given the robot's
+    world poses [t, 3] (x, y, yaw): the offset from the robot rotated by -yaw."""
+    offset = points - robot[:, None, :2]  # [t, k, 2]
+    c, s = np.cos(robot[:, 2])[:, None], np.sin(robot[:, 2])[:, None]
+    return np.stack([c * offset[..., 0] + s * offset[..., 1], -s * offset[..., 0] + c * offset[..., 1]], -1)
 
 
 def target_token_labels(ep: dict, frames_idx: list[int], cfg: USSConfig) -> np.ndarray:
@@ -291,11 +298,8 @@ def target_token_labels(ep: dict, frames_idx: list[int], cfg: USSConfig) -> np.n
     corners = np.array([[sx * r, sy * r, z] for sx in (-1, 1) for sy in (-1, 1) for z in (0.0, height)])  # [8, 3]
     robot = ep["robot_pose"][frames_idx].astype(np.float64)  # [t, 3] world (x, y, yaw)
     target = ep["target_pose"][frames_idx].astype(np.float64)  # [t, 3]
-    # Corners in the robot frame of each frame: rotate the world offset by -yaw.
-    offset = target[:, None, :2] + corners[None, :, :2] - robot[:, None, :2]  # [t, 8, 2]
-    c, s = np.cos(robot[:, 2])[:, None], np.sin(robot[:, 2])[:, None]
-    p_robot = np.stack([c * offset[..., 0] + s * offset[..., 1], -s * offset[..., 0] + c * offset[..., 1],
-                        np.broadcast_to(corners[None, :, 2], offset.shape[:2])], axis=-1)  # [t, 8, 3]  # fmt: skip
+    xy = world_to_robot_xy(robot, target[:, None, :2] + corners[None, :, :2])  # [t, 8, 2] corners, robot frame
+    p_robot = np.concatenate([xy, np.broadcast_to(corners[None, :, 2:], xy.shape[:2] + (1,))], axis=-1)  # [t, 8, 3]
     poses = ep["poses"].astype(np.float64)  # [v, 7] camera-in-robot
     rotation = quaternion_to_rotation(torch.from_numpy(poses[:, 3:])).numpy()  # [v, 3, 3] camera -> robot
     p_cam = np.einsum("tvkj,vji->tvki", p_robot[:, None] - poses[None, :, None, :3], rotation)  # R^T (p - t)

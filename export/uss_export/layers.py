@@ -12,6 +12,8 @@ the softmax finite.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 
 import torch
 import torch.nn.functional as F
@@ -83,6 +85,19 @@ class Attention(nn.Module):
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)  # [b, h, n, d]
         y = y.transpose(1, 2).reshape(b, n, c)  # [b, n, c]
         return self.proj(y)
+
+
+@contextmanager
+def kept_attention_weights(modules: Sequence[Attention]) -> Iterator[None]:
+    """Inside the block `modules` compute their weights explicitly and keep them (read them there); on exit
+    they go back to fused SDPA and drop the weights, so nothing outlives the step that needed them."""
+    for module in modules:
+        module.keep_weights = True
+    try:
+        yield
+    finally:
+        for module in modules:
+            module.keep_weights, module.weights = False, None
 
 
 class FeedForward(nn.Module):

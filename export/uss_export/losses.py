@@ -121,9 +121,9 @@ def uss_loss(
 ) -> LossTerms:
     """The total objective and its terms; pass wm_pred = wm_target = None when there is no world-model term,
     and token_logits = token_cover = None (the paper's objective) unless the auxiliary token loss is on;
-    attention_weights [b, v, r, p] (with token_cover) turns on the auxiliary attention term, and position
-    [b, 2] with position_target [b, 2] (robot-frame metres) the position term, over the samples with a visible
-    target (`visible` [b, v])."""
+    attention_weights [..., r, p] (with token_cover [..., p]) turns on the auxiliary attention term, and
+    position [b, 2] with position_target [b, 2] (robot-frame metres) the position term, over the samples with a
+    visible target (`visible` [b, v])."""
     wp = waypoint_loss(waypoints, waypoints_target)
     pres = presence_loss(presence_logits, visible)
     if (wm_pred is None) != (wm_target is None):

@@ -22,6 +22,7 @@ from torch import nn
 
 from uss_serve.model_config import PROMPT_TYPES, USSConfig
 
+from .layers import kept_attention_weights
 from .losses import LossTerms, uss_loss
 from .model import USS, check_input
 from .prompts import pad_prompt, point_pseudo_box, roi_align_tokens
@@ -315,21 +316,14 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
             bank.push(tokens[:, t])
             continue
         memory = bank.read()
-        for attn in attended:
-            attn.keep_weights = True
-        try:
+        with kept_attention_weights(attended):
             out = model.sparse_state(
                 model.representation, tokens[:, t].reshape(b * v, p, c), prompt_tokens, prompt_mask, *memory,
                 *geometry, return_fused=token_head is not None,
             )  # fmt: skip  # [b, v*q, c], [b, v] (, Z_f [b, v, p, c])
-        finally:
-            for attn in attended:
-                attn.keep_weights = False
-        if attended:  # head 0 of every decoder layer, the K_q query rows (not the presence query's)
-            rows = [attn.weights[:, 0, : cfg.num_queries] for attn in attended]  # each [b*v, q, p]
-            attention.append(torch.cat(rows, dim=1).reshape(b, v, -1, p))  # [b, v, layers*q, p]
-            for attn in attended:
-                attn.weights = None
+            if attended:  # head 0 of every decoder layer, the K_q query rows (not the presence query's)
+                rows = [attn.weights[:, 0, : cfg.num_queries] for attn in attended]  # each [b*v, q, p]
+                attention.append(torch.cat(rows, dim=1).reshape(b, v, -1, p))  # [b, v, layers*q, p]
         state, presence = out[:2]
         if token_head is not None:
             token_logits.append(token_head(out[2])[..., 0])  # [b, v, p]

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .control import waypoints_to_velocity
-from .sim_robot import RobotLimits, SimRobot
+from .sim_robot import SimRobot
 from .teacher import Teacher
 
 AXES = ("vx", "vy", "yaw_rate")  # robot frame: m/s forward, m/s left, rad/s counter-clockwise
@@ -25,7 +25,6 @@ AXES = ("vx", "vy", "yaw_rate")  # robot frame: m/s forward, m/s left, rad/s cou
 @dataclass
 class CommandAgreement:
     teacher: Teacher = field(default_factory=Teacher)
-    limits: RobotLimits = field(default_factory=RobotLimits)
     policy_commands: list[np.ndarray] = field(default_factory=list)
     teacher_commands: list[np.ndarray] = field(default_factory=list)
 
@@ -33,8 +32,8 @@ class CommandAgreement:
         """Record the policy's `command` for the robot's current state beside the teacher's for that state."""
         plan = self.teacher.plan(robot.world)
         wanted = waypoints_to_velocity(plan.waypoints, self.teacher.waypoint_dt)
-        self.policy_commands.append(self.limits.clamp(*command)[0])
-        self.teacher_commands.append(self.limits.clamp(*wanted)[0])
+        self.policy_commands.append(robot.limits.clamp(*command)[0])  # the limits the robot will apply
+        self.teacher_commands.append(robot.limits.clamp(*wanted)[0])
 
     @property
     def steps(self) -> int:
