@@ -6,7 +6,9 @@ import pytest
 from uss_sim import SimRobot, aggregate
 from uss_sim.dataset import load_episode, record_episode, write_episode
 from uss_sim.evaluate import run_episode
+from uss_sim.geometry import world_to_robot_xy
 from uss_sim.policies import TeacherPolicy
+from uss_sim.teacher import Teacher, face_target
 
 # Development seeds and held-out ones; 1000001 and 1000004 once got the robot pinned to a wall (the path was
 # planned from inside the wall's margin) and lost the target. On 30 held-out seeds (1000000..1000029) the
@@ -51,5 +53,32 @@ def test_dataset_rejects_negative_noise():
     try:
         with pytest.raises(ValueError, match="noise must be >= 0"):
             record_episode(robot, 0, "stt", noise=-1.0)
+    finally:
+        robot.close()
+
+
+def test_face_target_turns_only_the_last_waypoint():
+    wp = np.array([[0.4, 0.1], [0.8, 0.3], [2.0, -1.0]])
+    got = face_target(wp, np.array([0.0, 3.0]))  # target straight to the left
+    np.testing.assert_array_equal(got[:2], wp[:2])
+    np.testing.assert_allclose(got[-1], [0.0, np.hypot(2.0, -1.0)], atol=1e-12)  # its distance kept
+    held = face_target(np.zeros((2, 2)), np.array([-1.0, 0.0]))  # holding position, target behind
+    np.testing.assert_allclose(held[-1], [-0.3, 0.0], atol=1e-12)
+
+
+def test_teacher_yaw_label_points_at_the_target_now():
+    """The label's last waypoint (the velocity rule's yaw) lies on the bearing of the target's current position."""
+    robot = SimRobot(views=1, image_size=64, render_frames=False, max_steps=40)
+    teacher = Teacher(limits=robot.limits)
+    try:
+        robot.reset(2, "dt")
+        while not robot.done:
+            plan = teacher.plan(robot.world)
+            rel = world_to_robot_xy(robot.world.robot_pose, robot.world.walkers[0].pos[None])[0]
+            last = plan.waypoints[-1]
+            assert np.linalg.norm(last) >= 0.3 - 1e-6
+            turn = np.arctan2(last[1], last[0]) - np.arctan2(rel[1], rel[0])
+            assert abs(np.arctan2(np.sin(turn), np.cos(turn))) < 1e-5
+            robot.apply(*TeacherPolicy(teacher).act(robot).command)
     finally:
         robot.close()

@@ -17,9 +17,13 @@ At each step:
  5. labels: the positions at waypoint_dt, 2 waypoint_dt, ... in the current robot frame, and per view
     whether any of the target's seven keypoints is in the frustum and unoccluded.
 
-The velocity rule takes the yaw rate from the bearing of the last waypoint. A plan that holds position
-would leave that bearing undefined, so when the last waypoint is within 0.3 m of the robot it is moved
-0.3 m towards the target's predicted position: the label then says "stay here, face the target".
+The velocity rule takes the yaw rate from the bearing of the last waypoint. The rollout's last position
+(5 s ahead) lies where the target will have *walked*, which a camera cannot see, so the label's last
+waypoint is turned to the target's current bearing (its distance kept, at least 0.3 m): the yaw rate is then
+a proportional servo on where the target is now, which a model can read off the frame, and which keeps the
+target nearer the centre of the front camera (held-out seeds 1000000.., 10 episodes at 128 px: STT SR 1.0 /
+TR 0.99 vs 1.0 / 0.91 with the rollout's own last position, DT 0.9 / 0.89 vs 0.8 / 0.74). The other
+waypoints, and so (vx, vy), are the rollout's.
 """
 
 from __future__ import annotations
@@ -37,6 +41,16 @@ from .sim_robot import RobotLimits
 from .world import World
 
 ROLLOUT_DT = 0.1  # seconds
+
+
+def face_target(waypoints: np.ndarray, target: np.ndarray, min_reach: float = 0.3) -> np.ndarray:
+    """`waypoints` [m, 2] with the last one turned to the bearing of `target` (robot frame, metres), at its own
+    distance or `min_reach` metres, whichever is larger (a last waypoint at the origin has no bearing)."""
+    out = np.array(waypoints, dtype=np.float64)
+    bearing = math.atan2(float(target[1]), float(target[0]))
+    reach = max(float(np.linalg.norm(out[-1])), min_reach)
+    out[-1] = (reach * math.cos(bearing), reach * math.sin(bearing))
+    return out
 
 
 @dataclass
@@ -87,11 +101,7 @@ class Teacher:
         people = [(p, v, self.target_keepout)] + others
         positions = self._rollout(nav, path, base_len, total_len, speed, people, horizon, world.robot_pose[2])
         wp_world = positions[np.arange(1, self.num_waypoints + 1) * round(self.waypoint_dt / ROLLOUT_DT) - 1]
-        wp = world_to_robot_xy(world.robot_pose, wp_world)
-        if np.linalg.norm(wp[-1]) < 0.3:
-            target_ahead = world_to_robot_xy(world.robot_pose, (p + v * horizon)[None])[0]
-            d = target_ahead - wp[-1]
-            wp[-1] = wp[-1] + 0.3 * d / max(float(np.linalg.norm(d)), 1e-6)
+        wp = face_target(world_to_robot_xy(world.robot_pose, wp_world), world_to_robot_xy(world.robot_pose, p[None])[0])
         return TeacherPlan(wp.astype(np.float32), wp_world, follow, world.keypoint_visibility(0))
 
     def _path(self, nav, start: np.ndarray, goal: np.ndarray) -> list[np.ndarray]:
