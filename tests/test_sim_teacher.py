@@ -11,8 +11,8 @@ from uss_sim.policies import TeacherPolicy
 from uss_sim.teacher import Teacher, face_target
 
 # Development seeds and held-out ones; 1000001 and 1000004 once got the robot pinned to a wall (the path was
-# planned from inside the wall's margin) and lost the target. On 30 held-out seeds (1000000..1000029) the
-# teacher scores SR 100 %, TR 87.8 %, CR 0 (uss-eval --policy teacher --split stt --episodes 30 --seed 1000000).
+# planned from inside the wall's margin) and lost the target. On 10 held-out seeds (1000000..1000009) the
+# teacher scores SR 100 %, TR 98.9 %, CR 0 (uss-eval --policy teacher --split stt --episodes 10 --seed 1000000).
 NEAR_PERFECT_SEEDS = (0, 1, 1000001, 1000004, 1000008)
 
 

@@ -61,6 +61,11 @@ def test_checkpoint_meta_history_and_curves(straight, sim_data):
     assert provenance["trained"] is True and provenance["trained_on"]["episodes"] == 2
     for name, value in model.state_dict().items():
         torch.testing.assert_close(value, ckpt.model_state[name], rtol=0, atol=0)
+    # the same weights served without memory (the inference-time ablation): only the bank size changes
+    bare, provenance = build_model("tiny", str(straight), memory_length=0)
+    assert bare.cfg.memory_length == 0 and provenance["memory_length_override"]["served"] == 0
+    for name, value in bare.state_dict().items():
+        torch.testing.assert_close(value, ckpt.model_state[name], rtol=0, atol=0)
 
 
 def test_training_moved_the_weights(straight):
@@ -97,9 +102,15 @@ def test_another_seed_gives_other_weights(straight, sim_data, tmp_path):
 def test_init_keeps_the_architecture_and_takes_a_new_lr(straight, sim_data, tmp_path, capsys):
     out = tmp_path / "d.pt"
     base = ["--data", str(sim_data), "--init", str(straight), "--steps", "2", "--no-progress", "--loss-steps", "2"]
-    assert main([*base, "--out", str(out), "--lr", "1e-4", "--stop-after", "1"]) == 0
+    assert main([*base, "--out", str(out), "--lr", "1e-4", "--lambda-wm", "0", "--stop-after", "1"]) == 0
     ckpt = load_training_checkpoint(out)
     assert ckpt.config.lr == 1e-4 and ckpt.config.memory_length == 2 and ckpt.meta["init"] == "a.pt"
+    # a loss weight is not architecture: the stage trains without L_wm, the world model stays in the weights
+    assert ckpt.config.lambda_wm == 0 and ckpt.meta["objective"]["lambda_wm"] == 0
+    history = [json.loads(x) for x in out.with_suffix(".history.jsonl").read_text().splitlines()]
+    assert history[-1]["total"] == pytest.approx(sum(history[-1][k] * w for k, w in (
+        ("waypoint", 1.0), ("presence", ckpt.config.lambda_pres), ("token", ckpt.config.lambda_token),
+        ("attention", ckpt.config.lambda_attn), ("position", ckpt.config.lambda_pos))), rel=1e-5)
     assert main([*base, "--out", str(tmp_path / "e.pt"), "--memory-length", "0"]) == 2
     assert "--init: --memory-length cannot change the architecture" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "e.pt"), "--data-weight", "1", "--data-weight", "1"]) == 2

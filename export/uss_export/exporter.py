@@ -84,14 +84,21 @@ def build_model(
     vision_ckpt: str | None = None,
     text_ckpt: str | None = None,
     seed: int = 0,
+    memory_length: int | None = None,
 ) -> tuple[USS, dict]:
-    """The model to export and its provenance record."""
+    """The model to export and its provenance record. `memory_length` overrides the checkpoint's bank size
+    (the memory's weights do not depend on it): the inference-time ablation "same weights, no memory" at 0."""
     provenance: dict = {"seed": seed, "vision_ckpt": None, "text_ckpt": None, "source": None}
+    if memory_length is not None and not memory_length >= 0:
+        raise ValueError(f"memory_length: expected >= 0 frames, got {memory_length!r}")
     if checkpoint:
         ckpt = load_training_checkpoint(checkpoint)
         cfg = ckpt.config
         if config and config != cfg.name:
             raise SystemExit(f"--config {config} disagrees with the checkpoint's config {cfg.name!r}")
+        if memory_length is not None and memory_length != cfg.memory_length:
+            provenance["memory_length_override"] = {"trained": cfg.memory_length, "served": memory_length}
+            cfg = cfg.replace(memory_length=memory_length)
         torch.manual_seed(seed)
         model = USS(cfg)
         model.load_state_dict(ckpt.model_state, strict=True)
@@ -99,6 +106,8 @@ def build_model(
         provenance.update(ckpt.meta)
     else:
         cfg = mc.get_config(config)
+        if memory_length is not None:
+            cfg = cfg.replace(memory_length=memory_length)
         torch.manual_seed(seed)
         model = USS(cfg)
         provenance.update(weights="seeded-random", trained=False)
@@ -250,12 +259,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-verify", action="store_true", help="skip the ONNX Runtime vs PyTorch parity check")
     parser.add_argument("--evaluation", type=Path, default=None,
                         help="JSON of evaluation figures (e.g. uss-eval tables) to carry in the model's provenance")
+    parser.add_argument("--memory-length", type=int, default=None,
+                        help="memory-bank frames to serve with (default: the checkpoint's; 0 = only the prompt "
+                        "anchor, the inference-time 'no memory' ablation of a trained model)")
     parser.add_argument("--out", required=True, type=Path, help="main graph file, e.g. uss.onnx")
     args = parser.parse_args(argv)
     if not args.out.name.endswith(".onnx"):
         parser.error(f"--out must end in .onnx, got {args.out.name!r}")
     try:
-        model, provenance = build_model(args.config, args.checkpoint, args.vision_ckpt, args.text_ckpt, args.seed)
+        model, provenance = build_model(args.config, args.checkpoint, args.vision_ckpt, args.text_ckpt, args.seed,
+                                         args.memory_length)
     except (KeyError, FileNotFoundError, ValueError) as exc:
         parser.error(str(exc.args[0] if isinstance(exc, KeyError) else exc))
     if args.evaluation is not None:

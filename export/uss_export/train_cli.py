@@ -68,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="image-encoder blocks trained, counted from the last (default: the config's)")
     p.add_argument("--memory-length", type=int, default=None, help="memory-bank frames (ablation: 0)")
     p.add_argument("--no-world-model", action="store_true", help="ablation: train without L_wm and the EMA target")
+    p.add_argument("--lambda-wm", type=float, default=None,
+                   help="weight of L_wm (default: the config's, the paper's 0.2); 0 with --init fine-tunes a model "
+                        "that has a world model without its loss (the ablation of a later training stage)")
     p.add_argument("--planner-init", choices=("trunc_normal", "xavier"), default=None,
                    help="planner Linear init (default: the config's)")
     p.add_argument("--petr-on-tokens", action="store_true",
@@ -124,6 +127,10 @@ def model_config(args: argparse.Namespace) -> USSConfig:
         if not args.lambda_token >= 0:
             raise ValueError(f"--lambda-token: expected >= 0, got {args.lambda_token}")
         changes["lambda_token"] = args.lambda_token
+    if args.lambda_wm is not None:
+        if not args.lambda_wm >= 0:
+            raise ValueError(f"--lambda-wm: expected >= 0, got {args.lambda_wm}")
+        changes["lambda_wm"] = args.lambda_wm
     if args.lambda_attn is not None:
         if not args.lambda_attn >= 0:
             raise ValueError(f"--lambda-attn: expected >= 0, got {args.lambda_attn}")
@@ -226,7 +233,8 @@ def run(args: argparse.Namespace) -> Path:
         given = [k for k, v in fixed.items() if v is not None]
         if given:
             raise ValueError(f"--init: {', '.join(given)} cannot change the architecture of {args.init}")
-        optimisation = (("lr", args.lr), ("backbone_lr_mult", args.backbone_lr_mult), ("lambda_attn", args.lambda_attn))
+        optimisation = (("lr", args.lr), ("backbone_lr_mult", args.backbone_lr_mult), ("lambda_attn", args.lambda_attn),
+                        ("lambda_wm", args.lambda_wm))
         cfg = init.config.replace(**{k: v for k, v in optimisation if v is not None})
     else:
         cfg = model_config(args)

@@ -1,0 +1,33 @@
+"""The embedded default follows a person: one held-out STT episode through a real uss-serve serving the model
+that ships in the package, against standing still on the same seed.
+
+A closed loop over ~140 steps can drift apart between CPUs (ONNX Runtime's kernels round differently), so
+the test asks for a wide margin over the lower bound rather than for an exact outcome. On the machine that
+trained it the default followed this episode at every step (TR 100 %, success); standing still scores
+far less (figures: README, "Training")."""
+
+import json
+
+from server_harness import ServerProcess, model_metadata
+from uss_sim.eval_cli import main
+
+from uss_serve.settings import DEFAULT_MODEL
+
+SEED = 1000007  # held out: training and DAgger episodes use seeds below 1000000
+
+
+def _tracking_rate(tmp_path, name: str, *policy: str) -> float:
+    table = tmp_path / name
+    rc = main([*policy, "--split", "stt", "--prompt", "box", "--episodes", "1", "--seed", str(SEED),
+               "--table", str(table), "--no-progress"])  # fmt: skip
+    assert rc == 0
+    episode = json.loads(table.with_suffix(".json").read_text())["episodes"][0]
+    return episode["following_steps"] / episode["steps"]
+
+
+def test_the_embedded_default_is_trained_and_follows(tmp_path):
+    assert model_metadata(DEFAULT_MODEL)["provenance"].get("trained") is True, "the embedded default must be trained"
+    still = _tracking_rate(tmp_path, "still", "--policy", "still")
+    with ServerProcess(model=DEFAULT_MODEL) as server:
+        served = _tracking_rate(tmp_path, "served", "--server", f"ws://{server.host}:{server.port}")
+    assert served >= still + 0.3, (served, still)
