@@ -216,6 +216,7 @@ def test_health_ready_and_metrics(server, views):
         # The model file's own provenance decides what the server reports (the embedded default is trained).
         untrained = not model_metadata(model_file())["provenance"].get("trained", False)
         assert meta["model"]["untrained"] is untrained and set(meta["prompt_types"]) == set(P.PROMPT_TYPES)
+        assert not [v for v in _strings(meta["model"]["provenance"]) if v.startswith(("/", "~"))]  # no paths
         with WsClient(server) as ws:
             _start(ws, views)
             ws.request(P.step_message(_frames(views, 1), 0.1, 1, 5))  # an error, to be counted
@@ -277,3 +278,21 @@ def _metric(text: str, name: str, labels: str = "") -> float:
             if not labels or labels in head:
                 return float(value)
     raise AssertionError(f"no sample {name}{{{labels}}} in the metrics")
+
+
+def _strings(value):
+    """Every string inside a JSON value."""
+    if isinstance(value, dict):
+        return [s for v in value.values() for s in _strings(v)]
+    if isinstance(value, list):
+        return [s for v in value for s in _strings(v)]
+    return [value] if isinstance(value, str) else []
+
+
+def test_provenance_for_clients_keeps_file_names_only():
+    from uss_serve.sessions import _public
+
+    got = _public({"source": "/home/me/runs/uss.pt", "recipe": {"data": ["/work/runs/data", "C:\\runs\\dagger"]},
+                   "evaluation": {"how": "SR/TR/CR through uss-serve", "lineage": ["~/p1/uss.pt"]}, "seed": 0})
+    assert got == {"source": "uss.pt", "recipe": {"data": ["data", "dagger"]},
+                   "evaluation": {"how": "SR/TR/CR through uss-serve", "lineage": ["uss.pt"]}, "seed": 0}

@@ -445,9 +445,28 @@ class SessionManager:
         }
 
 
+_ABSOLUTE_PATH = re.compile(r"^(?:/|~|[A-Za-z]:[\\/])")
+
+
 def _public(provenance: dict[str, Any]) -> dict[str, Any]:
-    """Provenance for clients: file names only, never the exporting machine's paths."""
-    return {k: re.split(r"[\\/]", v)[-1] if isinstance(v, str) else v for k, v in provenance.items()}
+    """Provenance for clients: file names only, never the exporting or training machine's paths. Top-level
+    strings are file fields (cut to their last component); deeper down (the training recipe, the evaluation
+    notes) only absolute paths are cut, so that prose such as "SR/TR/CR" passes unchanged."""
+    return {k: _file_name(v) if isinstance(v, str) else _strip_paths(v) for k, v in provenance.items()}
+
+
+def _strip_paths(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _strip_paths(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_strip_paths(v) for v in value]
+    if isinstance(value, str) and _ABSOLUTE_PATH.match(value):
+        return _file_name(value)
+    return value
+
+
+def _file_name(path: str) -> str:
+    return re.split(r"[\\/]", path)[-1]
 
 
 def _echo(reply: dict[str, Any], msg: dict[str, Any]) -> dict[str, Any]:
