@@ -73,3 +73,16 @@ def test_bad_arguments_are_refused_by_name(server, tmp_path, capsys):
     assert "--size must be WxH in pixels, e.g. 640x480, got '640by480'" in capsys.readouterr().err
     assert main(["--server", server.http, "--views", "7", "--out", str(tmp_path)]) == 2
     assert "--views 7: the server's model takes" in capsys.readouterr().err
+
+
+def test_baseline_checks_it_runs_the_servers_model(server):
+    """The server sends clients its provenance with paths cut to file names; the baseline still recognises
+    its own model file, and refuses another one."""
+    import httpx
+    from uss_client.bench_baseline import Baseline, BaselineUnavailable
+
+    served = httpx.get(server.http + P.HTTP_MODEL, timeout=30).json()["model"]
+    Baseline(model_file(), threads=1, server_model=served)
+    other = {**served, "provenance": {**served["provenance"], "seed": -1}}
+    with pytest.raises(BaselineUnavailable, match="not the model the server runs"):
+        Baseline(model_file(), threads=1, server_model=other)

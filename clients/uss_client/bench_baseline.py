@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import time
 from pathlib import Path
 from typing import Any
@@ -61,6 +62,16 @@ def find_model(explicit: Path | None, server_model: dict[str, Any]) -> Path:
     )
 
 
+def _names_only(value: Any) -> Any:
+    """A provenance record with every string cut to its last path component: the server sends clients file
+    names instead of its paths, so the file's own record compares equal only after the same cut."""
+    if isinstance(value, dict):
+        return {k: _names_only(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_names_only(v) for v in value]
+    return re.split(r"[\\/]", value)[-1] if isinstance(value, str) else value
+
+
 class Baseline:
     def __init__(self, model: Path, threads: int, server_model: dict[str, Any] | None = None) -> None:
         try:
@@ -81,7 +92,8 @@ class Baseline:
         if raw is None:
             raise BaselineUnavailable(f"{model.name!r} has no 'uss' metadata: not a uss-export model")
         meta = json.loads(raw)
-        if server_model is not None and meta.get("provenance") != server_model.get("provenance"):
+        served = None if server_model is None else _names_only(server_model.get("provenance"))
+        if served is not None and _names_only(meta.get("provenance")) != served:
             raise BaselineUnavailable(
                 f"{model.name!r} is not the model the server runs (their provenance metadata differ)"
             )
