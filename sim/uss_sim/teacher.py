@@ -56,7 +56,6 @@ def face_target(waypoints: np.ndarray, target: np.ndarray, min_reach: float = 0.
 @dataclass
 class TeacherPlan:
     waypoints: np.ndarray  # f32 [m, 2], current robot frame, metres
-    waypoints_world: np.ndarray  # f64 [m, 2], world metres
     follow_point: np.ndarray  # world (x, y)
     visibility: np.ndarray  # bool [v]
 
@@ -102,7 +101,7 @@ class Teacher:
         positions = self._rollout(nav, path, base_len, total_len, speed, people, horizon, world.robot_pose[2])
         wp_world = positions[np.arange(1, self.num_waypoints + 1) * round(self.waypoint_dt / ROLLOUT_DT) - 1]
         wp = face_target(world_to_robot_xy(world.robot_pose, wp_world), world_to_robot_xy(world.robot_pose, p[None])[0])
-        return TeacherPlan(wp.astype(np.float32), wp_world, follow, world.keypoint_visibility(0))
+        return TeacherPlan(wp.astype(np.float32), follow, world.keypoint_visibility(0))
 
     def _path(self, nav, start: np.ndarray, goal: np.ndarray) -> list[np.ndarray]:
         """Polyline from the robot to the following point over the free space. A robot inside a wall's
