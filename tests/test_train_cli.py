@@ -59,6 +59,8 @@ def test_checkpoint_meta_history_and_curves(straight, sim_data):
     # the exporter reads the checkpoint and copies its meta into the provenance
     model, provenance = build_model("tiny", str(straight))
     assert provenance["trained"] is True and provenance["trained_on"]["episodes"] == 2
+    assert ckpt.meta["recipe"]["data"] == [str(sim_data.resolve())]  # kept whole to check a resume
+    assert provenance["recipe"]["data"] == [sim_data.name]  # a model file names the folder only
     for name, value in model.state_dict().items():
         torch.testing.assert_close(value, ckpt.model_state[name], rtol=0, atol=0)
     # the same weights served without memory (the inference-time ablation): only the bank size changes

@@ -103,7 +103,7 @@ def build_model(
         model = USS(cfg)
         model.load_state_dict(ckpt.model_state, strict=True)
         provenance.update(weights="checkpoint", trained=True, source=os.path.basename(checkpoint))
-        provenance.update(ckpt.meta)
+        provenance.update(_without_folders(ckpt.meta))
     else:
         cfg = mc.get_config(config)
         if memory_length is not None:
@@ -120,6 +120,17 @@ def build_model(
     if not checkpoint and (vision_ckpt or text_ckpt):
         provenance["weights"] = "pretrained-encoders-random-heads"
     return model.eval(), provenance
+
+
+def _without_folders(meta: dict) -> dict:
+    """Training meta for a model file: the checkpoint keeps its data folders resolved (to check a resume), a
+    model that ships names them only (as `trained_on` does), in its own recipe and in its init's."""
+    meta = copy.deepcopy(meta)
+    for holder in (meta, meta.get("init_meta") or {}):
+        recipe = holder.get("recipe")
+        if isinstance(recipe, dict) and recipe.get("data"):
+            recipe["data"] = [Path(d).name for d in recipe["data"]]
+    return meta
 
 
 def metadata(cfg: mc.USSConfig, paths: dict[str, Path], provenance: dict, fp16: bool) -> dict:

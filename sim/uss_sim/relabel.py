@@ -19,6 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .control import waypoints_to_velocity
+from .dataset import write_episode
 from .geometry import world_to_robot_xy
 from .teacher import face_target
 
@@ -50,13 +51,12 @@ def relabel_folder(src: str | Path, dst: str | Path, progress: bool = True) -> l
     if src.resolve() == dst.resolve():
         raise ValueError("--out must differ from the source folder (episodes are rewritten, not edited in place)")
     files = [e["file"] for index in indexes for e in json.loads(index.read_text())["episodes"]]
-    dst.mkdir(parents=True, exist_ok=True)
     written = []
     for name in tqdm(files, desc="uss-sim-relabel", unit="episode", disable=not progress):
         with np.load(src / name, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
-        np.savez_compressed(dst / name, **relabel_episode(arrays))
-        written.append(dst / name)
+        written.append(write_episode(dst / name, relabel_episode(arrays)))
+    dst.mkdir(parents=True, exist_ok=True)  # also when the index lists no episodes
     for index in indexes:
         shutil.copy(index, dst / index.name)
     return written
