@@ -113,6 +113,15 @@ def test_init_keeps_the_architecture_and_takes_a_new_lr(straight, sim_data, tmp_
     assert history[-1]["total"] == pytest.approx(sum(history[-1][k] * w for k, w in (
         ("waypoint", 1.0), ("presence", ckpt.config.lambda_pres), ("token", ckpt.config.lambda_token),
         ("attention", ckpt.config.lambda_attn), ("position", ckpt.config.lambda_pos))), rel=1e-5)
+    # unfreezing encoder blocks is a freezing choice, not architecture: only the last block learns
+    unfrozen = tmp_path / "u.pt"
+    assert main([*base, "--out", str(unfrozen), "--trainable-blocks", "1", "--stop-after", "1"]) == 0
+    assert load_training_checkpoint(unfrozen).config.vision.trainable_blocks == 1
+    before, after = _state(straight), _state(unfrozen)
+    blocks = sorted({k.split(".")[3] for k in after if k.startswith("vision.transformer.resblocks.")}, key=int)
+    changed = {b for b in blocks for k in after if k.startswith(f"vision.transformer.resblocks.{b}.")
+               and not torch.equal(after[k], before[k])}  # fmt: skip
+    assert changed == {blocks[-1]}
     assert main([*base, "--out", str(tmp_path / "e.pt"), "--memory-length", "0"]) == 2
     assert "--init: --memory-length cannot change the architecture" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "e.pt"), "--data-weight", "1", "--data-weight", "1"]) == 2

@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from uss_serve.model_config import PROMPT_TYPES, USSConfig, get_config
+from uss_serve.model_config import PROMPT_TYPES, USSConfig, VisionConfig, get_config
 
 from .checkpoints import TrainingCheckpoint, load_training_checkpoint, save_training_checkpoint
 from .curves import plot_curves
@@ -65,7 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backbone-lr-mult", type=float, default=None,
                    help="learning-rate factor of the PE towers (default: the config's, 0.1)")
     p.add_argument("--trainable-blocks", type=int, default=None,
-                   help="image-encoder blocks trained, counted from the last (default: the config's)")
+                   help="image-encoder blocks trained, counted from the last (default: the config's); with --init it "
+                        "unfreezes (or freezes) blocks of the initial model's encoder")
     p.add_argument("--memory-length", type=int, default=None, help="memory-bank frames (ablation: 0)")
     p.add_argument("--no-world-model", action="store_true", help="ablation: train without L_wm and the EMA target")
     p.add_argument("--lambda-wm", type=float, default=None,
@@ -100,15 +101,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def with_trainable_blocks(vision: VisionConfig, blocks: int | None) -> VisionConfig:
+    """The image-encoder config with `--trainable-blocks` applied (unchanged when not given)."""
+    if blocks is None:
+        return vision
+    if not 0 <= blocks <= vision.layers:
+        raise ValueError(f"--trainable-blocks: expected 0..{vision.layers}, got {blocks}")
+    return dataclasses.replace(vision, trainable_blocks=blocks)
+
+
 def model_config(args: argparse.Namespace) -> USSConfig:
     """The config named by --config with the command line's overrides applied."""
     cfg = get_config(args.config)
-    vision = cfg.vision
-    if args.trainable_blocks is not None:
-        if not 0 <= args.trainable_blocks <= vision.layers:
-            raise ValueError(f"--trainable-blocks: expected 0..{vision.layers}, got {args.trainable_blocks}")
-        vision = dataclasses.replace(vision, trainable_blocks=args.trainable_blocks)
-    changes = {"vision": vision}
+    changes = {"vision": with_trainable_blocks(cfg.vision, args.trainable_blocks)}
     if args.lr is not None:
         changes["lr"] = args.lr
     if args.backbone_lr_mult is not None:
@@ -226,7 +231,7 @@ def run(args: argparse.Namespace) -> Path:
         cfg = resumed.config
     elif init is not None:
         # The architecture is the initial weights'; only the optimisation may change (e.g. a lower lr).
-        fixed = {"--trainable-blocks": args.trainable_blocks, "--memory-length": args.memory_length,
+        fixed = {"--memory-length": args.memory_length,
                  "--no-world-model": args.no_world_model or None, "--lambda-token": args.lambda_token,
                  "--lambda-pos": args.lambda_pos,
                  "--planner-init": args.planner_init, "--petr-on-tokens": args.petr_on_tokens or None}  # fmt: skip
@@ -236,6 +241,9 @@ def run(args: argparse.Namespace) -> Path:
         optimisation = (("lr", args.lr), ("backbone_lr_mult", args.backbone_lr_mult), ("lambda_attn", args.lambda_attn),
                         ("lambda_wm", args.lambda_wm))
         cfg = init.config.replace(**{k: v for k, v in optimisation if v is not None})
+        # Which encoder blocks train is a freezing choice, not architecture: the weights keep their shapes, so a
+        # later stage may unfreeze blocks of the initial model's encoder (the paper fine-tunes its backbone).
+        cfg = cfg.replace(vision=with_trainable_blocks(cfg.vision, args.trainable_blocks))
     else:
         cfg = model_config(args)
 
