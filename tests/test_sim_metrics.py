@@ -10,6 +10,7 @@ from uss_sim.metrics import (
     VisibilityRule,
     aggregate,
     evaluate_trajectory,
+    wilson_interval,
 )
 
 SEEN = 5000.0  # pixels: visible at 640x480 (3000 .. 92160)
@@ -77,6 +78,18 @@ def test_aggregate_tracking_rate_is_step_weighted():
     assert m.sr == pytest.approx(25.0) and m.cr == pytest.approx(25.0)
     assert m.tr == pytest.approx(100 * 250 / 500)  # not the mean of per-episode rates (37.5)
     assert m.outcomes["lost"] == 1 and m.outcomes["timeout"] == 1
+    assert m.sr_ci95 == pytest.approx(wilson_interval(1, 4))
+
+
+def test_wilson_interval_matches_the_textbook_values():
+    # Wilson 95 % intervals (z = 1.96): 3 of 10 -> 10.8-60.3 %, 0 of 20 -> 0-16.1 %, 10 of 10 -> 72.2-100 %
+    assert wilson_interval(3, 10) == pytest.approx((10.78, 60.32), abs=0.01)
+    assert wilson_interval(0, 20) == pytest.approx((0.0, 16.11), abs=0.01)
+    assert wilson_interval(10, 10) == pytest.approx((72.25, 100.0), abs=0.01)
+    with pytest.raises(ValueError, match="n >= 1"):
+        wilson_interval(0, 0)
+    with pytest.raises(ValueError, match="successes <= n"):
+        wilson_interval(5, 4)
 
 
 def test_bad_inputs_get_clear_errors():

@@ -114,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     print(report.table())
     md, js = report.write(args.table or f"eval_{policy_name}_{args.split}_{args.prompt}")
     print(
-        f"SR {metrics.sr:.1f}  TR {metrics.tr:.1f}  CR {metrics.cr:.1f}  ({metrics.episodes} episodes); "
+        f"SR {metrics.sr:.1f} (95% {metrics.sr_ci95[0]:.0f}-{metrics.sr_ci95[1]:.0f})  TR {metrics.tr:.1f}  "
+        f"CR {metrics.cr:.1f}  ({metrics.episodes} episodes); "
         f"table: {md}, {js}" + (f"; video: {args.video}" if args.video else "")
     )
     return 0

@@ -92,9 +92,10 @@ class EvalReport:
             f"# uss-eval: {self.policy} on {self.split.upper()} with {self.prompt} prompts "
             f"({views} view{'s' if views > 1 else ''})",
             "",
-            "| split | prompt | policy | episodes | SR % | TR % | CR % |",
-            "| --- | --- | --- | ---: | ---: | ---: | ---: |",
-            f"| {self.split} | {self.prompt} | {self.policy} | {m.episodes} | {m.sr:.1f} | {m.tr:.1f} | {m.cr:.1f} |",
+            "| split | prompt | policy | episodes | SR % | SR 95% interval | TR % | CR % |",
+            "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |",
+            f"| {self.split} | {self.prompt} | {self.policy} | {m.episodes} | {m.sr:.1f} | "
+            f"{m.sr_ci95[0]:.0f}-{m.sr_ci95[1]:.0f} | {m.tr:.1f} | {m.cr:.1f} |",
             "",
             "outcomes: " + ", ".join(f"{k} {v}" for k, v in m.outcomes.items()),
             "",

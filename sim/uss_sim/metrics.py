@@ -161,6 +161,20 @@ class SplitMetrics:
     tr: float  # step-weighted tracking rate, percent
     cr: float  # collision rate, percent
     outcomes: dict[str, int]
+    sr_ci95: tuple[float, float] = (0.0, 100.0)  # Wilson 95% interval of SR, percent
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a rate, in percent. Why: at 10 episodes one episode is 10 points of SR, so a
+    figure without its interval invites reading noise as a difference (3 of 10 is compatible with 11-60 %)."""
+    if n <= 0:
+        raise ValueError(f"wilson_interval: expected n >= 1 episodes, got {n}")
+    if not 0 <= successes <= n:
+        raise ValueError(f"wilson_interval: expected 0 <= successes <= n ({n}), got {successes}")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return 100.0 * max(0.0, centre - half), 100.0 * min(1.0, centre + half)
 
 
 def aggregate(results: list[EpisodeResult]) -> SplitMetrics:
@@ -176,4 +190,5 @@ def aggregate(results: list[EpisodeResult]) -> SplitMetrics:
         tr=100.0 * sum(r.following_steps for r in results) / max(steps, 1),
         cr=100.0 * sum(r.collided for r in results) / n,
         outcomes=counts,
+        sr_ci95=wilson_interval(sum(r.success for r in results), n),
     )
