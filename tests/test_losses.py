@@ -26,6 +26,24 @@ def test_waypoint_loss_is_l1_over_2m_then_batch_mean() -> None:
     m = 5
     pred, target = torch.zeros(1, m, 2), torch.full((1, m, 2), 0.3)
     assert waypoint_loss(pred, target).item() == pytest.approx(0.3)  # 10 * 0.3 / (2 * 5)
+    # a uniform error keeps its value under any control weight (the weights have mean 1)
+    assert waypoint_loss(pred, target, control_weight=3.0).item() == pytest.approx(0.3)
+
+
+def test_control_weight_weighs_the_first_and_last_waypoint() -> None:
+    m = 5
+    target = torch.zeros(1, m, 2)
+    first, middle = target.clone(), target.clone()
+    first[0, 0, 0] = 1.0  # an error of 1 m on w_0.x only
+    middle[0, 2, 0] = 1.0  # the same error on a waypoint the velocity rule does not read
+    # weights (3, 1, 1, 1, 3) scaled by 5 / 9: w_0 counts 15/9, w_2 5/9, each / (2 * 5)
+    assert waypoint_loss(first, target, control_weight=3.0).item() == pytest.approx(15 / 9 / 10)
+    assert waypoint_loss(middle, target, control_weight=3.0).item() == pytest.approx(5 / 9 / 10)
+    last = target.clone()
+    last[0, -1, 1] = 1.0
+    assert waypoint_loss(last, target, 3.0).item() == pytest.approx(waypoint_loss(first, target, 3.0).item())
+    with pytest.raises(ValueError, match="control_weight: expected > 0"):
+        waypoint_loss(first, target, control_weight=0.0)
 
 
 def test_presence_loss_is_binary_cross_entropy_mean_over_views() -> None:

@@ -104,8 +104,10 @@ def test_another_seed_gives_other_weights(straight, sim_data, tmp_path):
 def test_init_keeps_the_architecture_and_takes_a_new_lr(straight, sim_data, tmp_path, capsys):
     out = tmp_path / "d.pt"
     base = ["--data", str(sim_data), "--init", str(straight), "--steps", "2", "--no-progress", "--loss-steps", "2"]
-    assert main([*base, "--out", str(out), "--lr", "1e-4", "--lambda-wm", "0", "--stop-after", "1"]) == 0
+    assert main([*base, "--out", str(out), "--lr", "1e-4", "--lambda-wm", "0", "--stop-after", "1",
+                 "--control-waypoint-weight", "3"]) == 0  # fmt: skip
     ckpt = load_training_checkpoint(out)
+    assert ckpt.config.control_waypoint_weight == 3.0 and ckpt.meta["objective"]["control_waypoint_weight"] == 3.0
     assert ckpt.config.lr == 1e-4 and ckpt.config.memory_length == 2 and ckpt.meta["init"] == "a.pt"
     # a loss weight is not architecture: the stage trains without L_wm, the world model stays in the weights
     assert ckpt.config.lambda_wm == 0 and ckpt.meta["objective"]["lambda_wm"] == 0
@@ -122,6 +124,8 @@ def test_init_keeps_the_architecture_and_takes_a_new_lr(straight, sim_data, tmp_
     changed = {b for b in blocks for k in after if k.startswith(f"vision.transformer.resblocks.{b}.")
                and not torch.equal(after[k], before[k])}  # fmt: skip
     assert changed == {blocks[-1]}
+    assert main([*base, "--out", str(tmp_path / "w.pt"), "--control-waypoint-weight", "0"]) == 2
+    assert "--control-waypoint-weight: expected > 0, got 0.0" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "e.pt"), "--memory-length", "0"]) == 2
     assert "--init: --memory-length cannot change the architecture" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "e.pt"), "--data-weight", "1", "--data-weight", "1"]) == 2

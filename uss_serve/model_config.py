@@ -154,6 +154,10 @@ class USSConfig:
     # Planner Linear init: "trunc_normal" (std 0.02, the ViT/BERT convention for pretrained-scale runs) or
     # "xavier" (DETR's transformer init: attention starts far from uniform, so short from-scratch runs learn).
     planner_init: str = "trunc_normal"
+    # Not in the paper: L_wp weight of the first and the last waypoint, the two the velocity rule reads (w_0 sets
+    # vx, vy; the last one's bearing the yaw rate); the weights are normalised to mean 1 over the M waypoints, so
+    # 1.0 is the paper's uniform L_wp exactly (docs/ARCHITECTURE.md, "Training at small scale").
+    control_waypoint_weight: float = 1.0
     smoothl1_beta: float = 1.0  # not published; PyTorch's default
     ema_momentum: float = 0.996  # not published; BYOL/JEPA-style value for short trainings
     depth_bins: int = 64  # PETR depth bins

@@ -36,12 +36,21 @@ def _same_shape(name: str, pred: torch.Tensor, target: torch.Tensor) -> None:
         raise ValueError(f"{name}: prediction shape {list(pred.shape)} differs from target {list(target.shape)}")
 
 
-def waypoint_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """pred, target [b, m, 2] metres -> scalar: per-sample L1 summed over waypoints and axes / (2M), batch mean."""
+def waypoint_loss(pred: torch.Tensor, target: torch.Tensor, control_weight: float = 1.0) -> torch.Tensor:
+    """pred, target [b, m, 2] metres -> scalar: per-sample L1 summed over waypoints and axes / (2M), batch mean.
+
+    control_weight != 1 weighs the first and the last waypoint (what the velocity rule reads) by that factor
+    against the others, the M weights scaled to mean 1; 1.0 is the paper's uniform sum."""
     _same_shape("waypoints", pred, target)
     if pred.dim() != 3 or pred.shape[-1] != 2:
         raise ValueError(f"waypoints: expected [b, m, 2], got {list(pred.shape)}")
-    per_sample = (pred - target).abs().sum(dim=(1, 2)) / (2 * pred.shape[1])  # [b]
+    if not control_weight > 0:
+        raise ValueError(f"control_weight: expected > 0, got {control_weight}")
+    m = pred.shape[1]
+    weights = pred.new_ones(m)
+    weights[0] = weights[-1] = control_weight
+    weights = weights * (m / weights.sum())  # mean 1: the loss keeps the paper's scale
+    per_sample = ((pred - target).abs().sum(dim=2) * weights).sum(dim=1) / (2 * m)  # [b]
     return per_sample.mean()
 
 
@@ -118,13 +127,14 @@ def uss_loss(
     position: torch.Tensor | None = None,
     position_target: torch.Tensor | None = None,
     lambda_pos: float = 0.0,
+    control_weight: float = 1.0,
 ) -> LossTerms:
     """The total objective and its terms; pass wm_pred = wm_target = None when there is no world-model term,
     and token_logits = token_cover = None (the paper's objective) unless the auxiliary token loss is on;
     attention_weights [..., r, p] (with token_cover [..., p]) turns on the auxiliary attention term, and
     position [b, 2] with position_target [b, 2] (robot-frame metres) the position term, over the samples with a
-    visible target (`visible` [b, v])."""
-    wp = waypoint_loss(waypoints, waypoints_target)
+    visible target (`visible` [b, v]); control_weight weighs L_wp's first and last waypoint (`waypoint_loss`)."""
+    wp = waypoint_loss(waypoints, waypoints_target, control_weight)
     pres = presence_loss(presence_logits, visible)
     if (wm_pred is None) != (wm_target is None):
         raise ValueError("wm_pred, wm_target: give both or neither")

@@ -72,6 +72,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lambda-wm", type=float, default=None,
                    help="weight of L_wm (default: the config's, the paper's 0.2); 0 with --init fine-tunes a model "
                         "that has a world model without its loss (the ablation of a later training stage)")
+    p.add_argument("--control-waypoint-weight", type=float, default=None,
+                   help="L_wp weight of the first and last waypoint, the two the velocity rule reads, against 1 for "
+                        "the others (mean-normalised; default: the config's, 1 = the paper's uniform L_wp); "
+                        "allowed with --init")
     p.add_argument("--planner-init", choices=("trunc_normal", "xavier"), default=None,
                    help="planner Linear init (default: the config's)")
     p.add_argument("--petr-on-tokens", action="store_true",
@@ -136,6 +140,8 @@ def model_config(args: argparse.Namespace) -> USSConfig:
         if not args.lambda_wm >= 0:
             raise ValueError(f"--lambda-wm: expected >= 0, got {args.lambda_wm}")
         changes["lambda_wm"] = args.lambda_wm
+    if args.control_waypoint_weight is not None:
+        changes["control_waypoint_weight"] = args.control_waypoint_weight
     if args.lambda_attn is not None:
         if not args.lambda_attn >= 0:
             raise ValueError(f"--lambda-attn: expected >= 0, got {args.lambda_attn}")
@@ -218,6 +224,8 @@ def run(args: argparse.Namespace) -> Path:
     torch.set_num_threads(args.threads)
     prompts = _parse_list(args.prompts, PROMPT_TYPES, "--prompts")
     splits = _parse_list(args.splits, None, "--splits") if args.splits else None
+    if args.control_waypoint_weight is not None and not args.control_waypoint_weight > 0:
+        raise ValueError(f"--control-waypoint-weight: expected > 0, got {args.control_waypoint_weight}")
     if args.resume and args.init:
         raise ValueError("--resume and --init: give one (resume continues --out; init starts a new run)")
     if args.resume and not args.out.is_file():
@@ -239,7 +247,7 @@ def run(args: argparse.Namespace) -> Path:
         if given:
             raise ValueError(f"--init: {', '.join(given)} cannot change the architecture of {args.init}")
         optimisation = (("lr", args.lr), ("backbone_lr_mult", args.backbone_lr_mult), ("lambda_attn", args.lambda_attn),
-                        ("lambda_wm", args.lambda_wm))
+                        ("lambda_wm", args.lambda_wm), ("control_waypoint_weight", args.control_waypoint_weight))
         cfg = init.config.replace(**{k: v for k, v in optimisation if v is not None})
         # Which encoder blocks train is a freezing choice, not architecture: the weights keep their shapes, so a
         # later stage may unfreeze blocks of the initial model's encoder (the paper fine-tunes its backbone).
@@ -290,7 +298,8 @@ def run(args: argparse.Namespace) -> Path:
         "objective": {"lambda_pres": cfg.lambda_pres, "lambda_wm": cfg.lambda_wm if cfg.use_world_model else 0.0,
                       "ema_momentum": cfg.ema_momentum, "world_model": cfg.use_world_model,
                       "memory_length": cfg.memory_length, "lambda_token": cfg.lambda_token,
-                      "lambda_attn": cfg.lambda_attn, "lambda_pos": cfg.lambda_pos},  # fmt: skip
+                      "lambda_attn": cfg.lambda_attn, "lambda_pos": cfg.lambda_pos,
+                      "control_waypoint_weight": cfg.control_waypoint_weight},  # fmt: skip
         "optimiser": {"lr": cfg.lr, "backbone_lr_mult": cfg.backbone_lr_mult, "weight_decay": cfg.weight_decay,
                       "grad_clip": cfg.grad_clip, "schedule": "cosine", "trainable_vision_blocks":
                       cfg.vision.trainable_blocks, "parameters": counts},  # fmt: skip

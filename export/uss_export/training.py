@@ -369,6 +369,7 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
         torch.stack(positions, dim=1).flatten(0, 1) if positions else None,  # [b*steps, 2]
         batch.target_position[:, k:].flatten(0, 1) if positions else None,
         cfg.lambda_pos,
+        cfg.control_waypoint_weight,
     )
 
 
