@@ -100,6 +100,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--probe-windows", type=int, default=0,
                    help="windows of the input-dependence probe run at every checkpoint (0 = off; see probe())")
     p.add_argument("--cache", type=Path, default=None, help="uncompressed frame cache (default: DATA/cache)")
+    p.add_argument("--device", default="cpu",
+                   help="where to train: cpu, or cuda / cuda:N on a machine with a GPU (checkpoints load "
+                        "onto the CPU, so a GPU run resumes, exports and serves on a CPU-only machine; bit-for-bit "
+                        "determinism for a seed holds on the CPU only)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core box)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -158,7 +162,25 @@ def side_paths(out: Path) -> tuple[Path, Path]:
     return out.with_suffix(".history.jsonl"), out.with_suffix(".curves.png")
 
 
-def probe(model: USS, sampler: WindowSampler, windows: int, prompts: tuple[str, ...]) -> dict[str, float]:
+def training_device(name: str) -> torch.device:
+    """`--device`, checked: a clear error where the machine has no such device."""
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise ValueError(f"--device: expected cpu, cuda or cuda:N, got {name!r}") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {name}: PyTorch sees no CUDA device here (torch.cuda.is_available() is "
+                             "False); train with --device cpu")  # fmt: skip
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ValueError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) visible")
+    elif device.type != "cpu":
+        raise ValueError(f"--device: expected cpu, cuda or cuda:N, got {name!r}")
+    return device
+
+
+def probe(model: USS, sampler: WindowSampler, windows: int, prompts: tuple[str, ...],
+          device: torch.device | str = "cpu") -> dict[str, float]:  # fmt: skip
     """Fit and input-dependence of the plan on `windows` fixed windows (last loss step of each, no grad).
 
     l1: the waypoint loss; l1_median: the same loss of the best constant plan (the labels' median), so a model
@@ -172,7 +194,7 @@ def probe(model: USS, sampler: WindowSampler, windows: int, prompts: tuple[str, 
     try:
         with torch.no_grad():
             for k in range(windows):
-                batch = sampler.sample(_PROBE_SEED, k, prompts[k % len(prompts)])
+                batch = sampler.sample(_PROBE_SEED, k, prompts[k % len(prompts)]).to(device)
                 plans.clear()
                 window_loss(model, batch)
                 preds.append(plans[-1][0])  # [m, 2] the plan at the window's last loss step
@@ -222,6 +244,7 @@ def _parse_list(value: str, allowed: tuple[str, ...] | None, name: str) -> tuple
 def run(args: argparse.Namespace) -> Path:
     """Train as the arguments say; returns the checkpoint path."""
     torch.set_num_threads(args.threads)
+    device = training_device(args.device)
     prompts = _parse_list(args.prompts, PROMPT_TYPES, "--prompts")
     splits = _parse_list(args.splits, None, "--splits") if args.splits else None
     if args.control_waypoint_weight is not None and not args.control_waypoint_weight > 0:
@@ -282,6 +305,7 @@ def run(args: argparse.Namespace) -> Path:
         tqdm.write(f"uss-train: image encoder from {args.vision_checkpoint} ({report})")
     if init is not None:
         model.load_state_dict(init.model_state, strict=True)
+    model.to(device)  # before the optimiser: its state (and a resumed one's) lives where the parameters do
     counts = apply_freezing(model)
     optimizer = build_optimizer(model)
     scheduler = cosine_schedule(optimizer, steps, warmup)
@@ -326,11 +350,12 @@ def run(args: argparse.Namespace) -> Path:
         meta["wall_s"] = meta.get("wall_s", 0.0) + time.perf_counter() - save.since
         save.since = time.perf_counter()
         state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()}
-        save_training_checkpoint(args.out, TrainingCheckpoint(cfg, model.state_dict(), state, step, dict(meta)))
+        save_training_checkpoint(args.out, TrainingCheckpoint(cfg, model.state_dict(), state, step,
+                                                              {**meta, "device": str(device)}))  # fmt: skip
         if history:
             plot_curves(history, curves_path, title=f"{args.out.name}: {cfg.name}, {step} steps")
         if args.probe_windows:
-            row = {"step": step, **probe(model, sampler, args.probe_windows, prompts)}
+            row = {"step": step, **probe(model, sampler, args.probe_windows, prompts, device)}
             with probe_path.open("a") as f:
                 f.write(json.dumps(row) + "\n")
             tqdm.write(f"uss-train: probe at step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()
@@ -343,7 +368,7 @@ def run(args: argparse.Namespace) -> Path:
         stop = steps if args.stop_after is None else min(steps, start + args.stop_after)
         for step in range(start, stop):
             prompt_type = prompts[step % len(prompts)]
-            batch = sampler.sample(args.seed, step, prompt_type)
+            batch = sampler.sample(args.seed, step, prompt_type).to(device)
             out = train_step(model, batch, optimizer, scheduler)
             row = {"step": step, "prompt": prompt_type, **out}
             history.append(row)

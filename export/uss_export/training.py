@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 from torch import nn
@@ -62,6 +62,11 @@ class WindowBatch:
     # [b, t, 2] the target's robot-frame (x, y) metres per frame (data.target_positions), for the auxiliary
     # position loss; required when the model has a target_position_head, ignored otherwise.
     target_position: torch.Tensor | None = None
+
+    def to(self, device: torch.device | str) -> WindowBatch:
+        """The same batch with every tensor on `device` (the sampler builds batches on the CPU)."""
+        moved = {f.name: getattr(self, f.name) for f in fields(self)}
+        return WindowBatch(**{k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in moved.items()})
 
     def validate(self, cfg: USSConfig) -> None:
         if self.images.dim() != 6:
