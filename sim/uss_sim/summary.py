@@ -18,6 +18,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from .episodes import SPLITS
 from .metrics import EpisodeResult, SplitMetrics, aggregate
 
 
@@ -73,10 +74,12 @@ def pool(args: list[str]) -> list[Cell]:
                     raise ValueError(f"{path}: episode seed {result.seed} of {'/'.join(key)} is already pooled "
                                      "from another report (the same episode twice is not a bigger sample)")
                 cell[result.seed] = result
-    return [
+    cells = [
         Cell(*key, aggregate(list(results.values())), (min(results), max(results)), files[key])
         for key, results in episodes.items()
     ]
+    order = {split: i for i, split in enumerate(SPLITS)}  # STT, DT, AT; cells keep their order within a split
+    return sorted(cells, key=lambda c: order.get(c.split, len(order)))
 
 
 def table(cells: list[Cell]) -> str:
@@ -101,7 +104,8 @@ def plot(cells: list[Cell], path: str | Path, title: str = "") -> Path:
     except ImportError:
         raise ValueError("--plot needs matplotlib (pip install matplotlib)") from None
     splits = list(dict.fromkeys(c.split for c in cells))
-    fig, axes = plt.subplots(1, len(splits), figsize=(1.0 + 1.1 * max(3, len(cells) / len(splits)) * len(splits), 4),
+    columns = max(sum(c.split == split for c in cells) for split in splits)
+    fig, axes = plt.subplots(1, len(splits), figsize=(1.5 + 0.7 * max(columns, 3) * len(splits), 4.2),
                              squeeze=False, sharey=True)  # fmt: skip
     for ax, split in zip(axes[0], splits, strict=True):
         row = [c for c in cells if c.split == split]
@@ -115,7 +119,7 @@ def plot(cells: list[Cell], path: str | Path, title: str = "") -> Path:
         ax.set_ylim(0, 100)
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].set_ylabel("%")
-    axes[0][0].legend(fontsize=7, loc="upper left")
+    axes[0][-1].legend(fontsize=7, loc="upper right")
     if title:
         fig.suptitle(title)
     fig.tight_layout()
