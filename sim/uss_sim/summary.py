@@ -134,7 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="uss-eval-summary",
         description="Pool uss-eval JSON reports (run in blocks of seeds) into one row per label, split and prompt: "
-        "SR with its Wilson 95%% interval, step-weighted TR, CR.",
+        "SR with its Wilson 95% interval, step-weighted TR, CR.",
     )
     p.add_argument("reports", nargs="+", metavar="[LABEL=]REPORT.json",
                    help="uss-eval reports; a glob is expanded; the label defaults to the report's policy")  # fmt: skip
