@@ -56,6 +56,10 @@ def test_the_same_episode_twice_and_bad_files_are_refused(reports, tmp_path, cap
     bad.write_text('{"policy": "server"}')
     assert main([str(bad)]) == 2
     assert "not a uss-eval JSON report (lacks split, prompt, episodes)" in capsys.readouterr().err
+    bad.write_text(json.dumps({"policy": "still", "split": "dt", "prompt": "box", "episodes": [
+        {"outcome": "lost", "success": False, "collided": False, "steps": 5, "following_steps": 0}]}))
+    assert main([str(bad)]) == 2
+    assert "an episode without its seed" in capsys.readouterr().err
     bad.write_text("not json")
     assert main([str(bad)]) == 2
     assert "not a uss-eval JSON report" in capsys.readouterr().err

@@ -161,7 +161,7 @@ class SplitMetrics:
     tr: float  # step-weighted tracking rate, percent
     cr: float  # collision rate, percent
     outcomes: dict[str, int]
-    sr_ci95: tuple[float, float] = (0.0, 100.0)  # Wilson 95% interval of SR, percent
+    sr_ci95: tuple[float, float]  # Wilson 95% interval of SR, percent
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:

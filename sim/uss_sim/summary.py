@@ -68,6 +68,8 @@ def pool(args: list[str]) -> list[Cell]:
             cell = episodes.setdefault(key, {})
             files[key] = files.get(key, 0) + 1
             for e in report["episodes"]:
+                if e.get("seed") is None:
+                    raise ValueError(f"{path}: an episode without its seed (pooling needs each episode's seed)")
                 result = EpisodeResult(e["outcome"], e["success"], e["collided"], e["steps"], e["following_steps"],
                                        e.get("seed"), e.get("split", report["split"]))  # fmt: skip
                 if result.seed in cell:
