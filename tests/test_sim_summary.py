@@ -60,6 +60,9 @@ def test_the_same_episode_twice_and_bad_files_are_refused(reports, tmp_path, cap
         {"outcome": "lost", "success": False, "collided": False, "steps": 5, "following_steps": 0}]}))
     assert main([str(bad)]) == 2
     assert "an episode without its seed" in capsys.readouterr().err
+    bad.write_text(json.dumps({"policy": "still", "split": "dt", "prompt": "box", "episodes": [{"outcome": "lost"}]}))
+    assert main([str(bad)]) == 2
+    assert "an episode is not a uss-eval episode record" in capsys.readouterr().err
     bad.write_text("not json")
     assert main([str(bad)]) == 2
     assert "not a uss-eval JSON report" in capsys.readouterr().err

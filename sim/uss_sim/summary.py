@@ -56,6 +56,17 @@ def _read(path: Path) -> dict:
     return report
 
 
+def _episode(path: Path, row: dict) -> EpisodeResult:
+    """One episode of a report: EvalReport.write stores each as `asdict(EpisodeResult)`, so this is its inverse."""
+    try:
+        result = EpisodeResult(**row)
+    except TypeError as exc:
+        raise ValueError(f"{path}: an episode is not a uss-eval episode record ({exc})") from None
+    if result.seed is None:
+        raise ValueError(f"{path}: an episode without its seed (pooling needs each episode's seed)")
+    return result
+
+
 def pool(args: list[str]) -> list[Cell]:
     """The cells named by `args` (LABEL=PATH or PATH), in the order they first appear."""
     episodes: dict[tuple[str, str, str], dict[int, EpisodeResult]] = {}
@@ -68,10 +79,7 @@ def pool(args: list[str]) -> list[Cell]:
             cell = episodes.setdefault(key, {})
             files[key] = files.get(key, 0) + 1
             for e in report["episodes"]:
-                if e.get("seed") is None:
-                    raise ValueError(f"{path}: an episode without its seed (pooling needs each episode's seed)")
-                result = EpisodeResult(e["outcome"], e["success"], e["collided"], e["steps"], e["following_steps"],
-                                       e.get("seed"), e.get("split", report["split"]))  # fmt: skip
+                result = _episode(path, e)
                 if result.seed in cell:
                     raise ValueError(f"{path}: episode seed {result.seed} of {'/'.join(key)} is already pooled "
                                      "from another report (the same episode twice is not a bigger sample)")
