@@ -185,6 +185,11 @@ def test_small_scale_recipe_with_a_pretrained_encoder(straight, sim_data, tmp_pa
             "--trainable-blocks", "0", "--lambda-token", "1.0", "--planner-init", "xavier", "--petr-on-tokens",
             "--context-frames", "1", "--lambda-attn", "0.5", "--lambda-pos", "1.0"]  # fmt: skip
     assert main(args) == 0
+    assert list((sim_data / "cache").glob("*.features-*.npy"))  # the frozen encoder ran once per episode
+    plain = tmp_path / "plain.pt"  # the same run with the encoder in every step: the same weights
+    assert main([str(plain) if a == str(out) else a for a in args] + ["--no-feature-cache"]) == 0
+    for name, value in _state(plain).items():
+        torch.testing.assert_close(_state(out)[name], value, rtol=1e-4, atol=1e-5, msg=name)
     ckpt = load_training_checkpoint(out)
     cfg = ckpt.config
     assert cfg.lambda_token == 1.0 and cfg.planner_init == "xavier" and cfg.petr_on_tokens and cfg.lambda_attn == 0.5

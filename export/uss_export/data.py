@@ -110,8 +110,7 @@ class EpisodeStore:
                 if missing:
                     raise ValueError(f"{record.path}: missing {missing} (not a uss-sim-data episode)")
                 small = {k: data[k] for k in _EPISODE_KEYS if k != "frames"}
-                stamp = f"{record.path.parent.name}_{record.split}_{record.seed:06d}_{record.path.stat().st_mtime_ns}"
-                cache = self.cache_dir / f"{stamp}.npy"  # folder and mtime: a rewritten file gets a new cache
+                cache = self.cache_dir / f"{self.stamp(i)}.npy"
                 if not cache.is_file():
                     cache.parent.mkdir(parents=True, exist_ok=True)
                     tmp = cache.with_suffix(f".{os.getpid()}.tmp.npy")  # runs sharing a cache write apart
@@ -125,6 +124,12 @@ class EpisodeStore:
             self._small[i] = small
             self._frames[i] = np.load(cache, mmap_mode="r")
         return {**self._small[i], "frames": self._frames[i]}
+
+    def stamp(self, i: int) -> str:
+        """Name of episode i's derived files in the cache: folder, split, seed and mtime, so a rewritten or
+        relabelled episode file never reads another's cache."""
+        record = self.records[i]
+        return f"{record.path.parent.name}_{record.split}_{record.seed:06d}_{record.path.stat().st_mtime_ns}"
 
     def summary(self) -> dict:
         """What the store holds, for the checkpoint's meta: episodes and frames per split, seeds per split."""
@@ -157,7 +162,10 @@ class WindowSampler:
         context_frames: at most this many memory-filling frames before the loss steps (besides the prompt
         frame); None = memory_length, the full bank. Fewer is cheaper: the loss steps then meet a partly
         filled bank, as the server's first steps of a session do, and later loss steps of the window still
-        read the earlier ones from the memory."""
+        read the earlier ones from the memory.
+
+        features: set (after construction, once the model's encoder is loaded) to an `EncoderFeatureCache` of
+        the model's frozen image encoder, and windows carry its output ("features") instead of "images"."""
         if loss_steps < 1:
             raise ValueError(f"loss_steps: expected >= 1, got {loss_steps}")
         if context_frames is not None and context_frames < 0:
@@ -166,6 +174,7 @@ class WindowSampler:
         if batch_size < 1:
             raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
         self.store, self.cfg, self.loss_steps, self.batch_size = store, cfg, loss_steps, batch_size
+        self.features = None  # an EncoderFeatureCache, see above
         self.tokenizer = tokenizer or ClipTokenizer(context_length=cfg.text.context_length)
         # Window end points: every j with j + n <= t, so each frame of an episode can be a loss step.
         starts = [max(0, r.steps - loss_steps + 1) for r in store.records]
@@ -234,9 +243,12 @@ class WindowSampler:
         if (fh, fw) != (hw, hw):
             raise ValueError(f"{path}: frames are {fw}x{fh}, the model input is {hw}x{hw} (render the data with "
                              f"uss-sim-data --image-size {hw})")  # fmt: skip
-        images = normalised_images(np.asarray(ep["frames"][frames_idx]), cfg)  # [t, v, 3, h, w]
+        if self.features is not None:  # the frozen encoder's output for these frames, [t, v, 1 + p, W]
+            pixels = {"features": self.features.frames(episode, frames_idx)}
+        else:
+            pixels = {"images": normalised_images(np.asarray(ep["frames"][frames_idx]), cfg)}  # [t, v, 3, h, w]
         out = {
-            "images": images,
+            **pixels,
             "waypoints": torch.from_numpy(ep["waypoints"][frames_idx].astype(np.float32)),  # [t, m, 2] metres
             "visibility": torch.from_numpy(ep["visibility"][frames_idx].astype(bool)),  # [t, v]
             "intrinsics": torch.from_numpy(ep["intrinsics"].astype(np.float32)),  # [v, 4] pixels (frame = model)
@@ -330,25 +342,28 @@ def model_mask(mask: np.ndarray, size: int) -> np.ndarray:
     return (resized >= 128).astype(np.float32)[None]
 
 
-_PER_FRAME = ("images", "waypoints", "visibility", "target_tokens", "target_position")  # window keys with a time axis
+# Window keys with a time axis; a window has "images" or, from an encoder feature cache, "features".
+_PER_FRAME = ("images", "features", "waypoints", "visibility", "target_tokens", "target_position")
 
 
 def collate(items: list[dict], prompt_type: str) -> WindowBatch:
     """Stack unbatched windows into one batch (loss steps are equal; context may differ, see below)."""
-    frames = min(x["images"].shape[0] for x in items)
-    if any(x["images"].shape[0] != frames for x in items):
+    length = [x["waypoints"].shape[0] for x in items]  # frames of each window
+    frames = min(length)
+    if any(n != frames for n in length):
         if min(x["context_frames"] for x in items) == 0:
             raise ValueError("collate: a window without context (frame 0 as a loss step) cannot share a batch with "
                              "longer windows; draw j >= 1 for batches (WindowSampler does)")  # fmt: skip
         # Windows near an episode's start are shorter. Cut the others' oldest context frames (never frame 0,
         # the prompt frame) so the batch is rectangular; those windows then see a shorter memory.
         cut = []
-        for x in items:
-            keep = [0, *range(x["images"].shape[0] - frames + 1, x["images"].shape[0])]
-            drop = x["images"].shape[0] - frames
+        for x, n in zip(items, length):
+            keep = [0, *range(n - frames + 1, n)]
+            drop = n - frames
             cut.append({**{k: (v[keep] if k in _PER_FRAME else v) for k, v in x.items()},
                         "context_frames": x["context_frames"] - drop})  # fmt: skip
         items = cut
     stacked = {k: torch.stack([x[k] for x in items]) for k in items[0] if k != "context_frames"}
+    stacked.setdefault("images", None)  # windows from an encoder feature cache carry "features" instead
     return WindowBatch(prompt_type=prompt_type, context_frames=items[0]["context_frames"],
                        geometry_valid=torch.ones(len(items), dtype=torch.bool), **stacked)  # fmt: skip

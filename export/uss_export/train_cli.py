@@ -31,6 +31,7 @@ from uss_serve.model_config import PROMPT_TYPES, USSConfig, VisionConfig, get_co
 from .checkpoints import TrainingCheckpoint, load_training_checkpoint, save_training_checkpoint
 from .curves import plot_curves
 from .data import EpisodeStore, WindowSampler
+from .feature_cache import EncoderFeatureCache
 from .model import USS
 from .training import apply_freezing, build_optimizer, cosine_schedule, train_step, window_loss
 
@@ -99,7 +100,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--save-every", type=int, default=200, help="checkpoint every N steps (and at the end)")
     p.add_argument("--probe-windows", type=int, default=0,
                    help="windows of the input-dependence probe run at every checkpoint (0 = off; see probe())")
-    p.add_argument("--cache", type=Path, default=None, help="uncompressed frame cache (default: DATA/cache)")
+    p.add_argument("--cache", type=Path, default=None, help="uncompressed frames and, with a frozen encoder, its features per episode (default: DATA/cache)")
+    p.add_argument("--no-feature-cache", action="store_true",
+                   help="run the frozen image encoder in every step instead of encoding each episode once into "
+                        "the cache folder (same losses, about twice the step time; the cache is only used when "
+                        "the encoder is frozen, --trainable-blocks 0)")
     p.add_argument("--device", default="cpu",
                    help="where to train: cpu, or cuda / cuda:N on a machine with a GPU (checkpoints load "
                         "onto the CPU, so a GPU run resumes, exports and serves on a CPU-only machine; bit-for-bit "
@@ -315,6 +320,8 @@ def run(args: argparse.Namespace) -> Path:
         optimizer.load_state_dict(resumed.optimizer_state["optimizer"])
         scheduler.load_state_dict(resumed.optimizer_state["scheduler"])
         start = resumed.step
+    if cfg.vision.trainable_blocks == 0 and not args.no_feature_cache:
+        sampler.features = EncoderFeatureCache(model, store, device)  # needs the final encoder weights: set here
 
     meta = {
         "trained_on": {"simulator": simulator_version(), "folders": [d.name for d in args.data], **store.summary()},

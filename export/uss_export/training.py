@@ -39,7 +39,9 @@ _NO_DECAY_MARKERS = ("embed", "quer")  # learned tables and queries: class/posit
 class WindowBatch:
     """T consecutive frames per sample and the prompt given on the first of them."""
 
-    images: torch.Tensor  # [b, t, v, 3, h, w], normalised like the server's preprocessing
+    images: torch.Tensor | None  # [b, t, v, 3, h, w], normalised like the server's preprocessing; or None with
+    # features: what the model's frozen image encoder makes of those images, [b, t, v, 1 + p, W]
+    # (EncoderFeatureCache), so a step skips the encoder pass; only for a model whose encoder does not train.
     waypoints: torch.Tensor  # [b, t, m, 2] ground truth, metres, robot frame at each frame (+x fwd, +y left)
     visibility: torch.Tensor  # [b, t, v] target visible per view (bool or {0, 1})
     intrinsics: torch.Tensor  # [b, v, 4] (fx, fy, cx, cy) model-input pixels; the rig is fixed over the window
@@ -62,6 +64,7 @@ class WindowBatch:
     # [b, t, 2] the target's robot-frame (x, y) metres per frame (data.target_positions), for the auxiliary
     # position loss; required when the model has a target_position_head, ignored otherwise.
     target_position: torch.Tensor | None = None
+    features: torch.Tensor | None = None
 
     def to(self, device: torch.device | str) -> WindowBatch:
         """The same batch with every tensor on `device` (the sampler builds batches on the CPU)."""
@@ -69,11 +72,19 @@ class WindowBatch:
         return WindowBatch(**{k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in moved.items()})
 
     def validate(self, cfg: USSConfig) -> None:
-        if self.images.dim() != 6:
-            raise ValueError(f"images: expected [b, t, v, 3, h, w], got {list(self.images.shape)}")
-        b, t, v = self.images.shape[:3]
+        if (self.images is None) == (self.features is None):
+            raise ValueError("images, features: expected exactly one of them (pixels, or the encoder's output)")
+        pixels = self.images if self.images is not None else self.features
+        if pixels.dim() != 6 - (self.images is None):
+            want = "[b, t, v, 3, h, w]" if self.images is not None else "[b, t, v, 1 + p, W]"
+            raise ValueError(f"{'images' if self.images is not None else 'features'}: expected {want}, got "
+                             f"{list(pixels.shape)}")  # fmt: skip
+        b, t, v = pixels.shape[:3]
         hw = cfg.image_size
-        check_input("images", self.images, (b, t, cfg.views, 3, hw, hw))
+        if self.images is not None:
+            check_input("images", self.images, (b, t, cfg.views, 3, hw, hw))
+        else:
+            check_input("features", self.features, (b, t, cfg.views, 1 + cfg.num_tokens, cfg.vision.width))
         check_input("waypoints", self.waypoints, (b, t, cfg.num_waypoints, 2))
         if self.visibility.shape != (b, t, v):
             raise ValueError(f"visibility: expected shape [{b}, {t}, {v}], got {list(self.visibility.shape)}")
@@ -285,7 +296,7 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
         batch = WindowBatch(**batch)
     cfg = model.cfg
     batch.validate(cfg)
-    b, t_len, v = batch.images.shape[:3]
+    b, t_len, v = batch.waypoints.shape[0], batch.waypoints.shape[1], cfg.views
     k = batch.context_frames
     p, c = cfg.num_tokens, cfg.dim
     geometry = (batch.intrinsics, batch.poses, batch.geometry_valid)
@@ -294,12 +305,18 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
         return model.image_features(images.flatten(0, 1)).unflatten(0, (b, images.shape[1], v))
 
     # The image encoder sees all frames of the window at once; everything after it is causal in time.
-    parts = []
-    if k:
-        with torch.no_grad():
-            parts.append(encode(batch.images[:, :k]))
-    parts.append(encode(batch.images[:, k:]))
-    features = torch.cat(parts, dim=1)  # [b, t, v, 1+p, W]
+    if batch.features is not None:  # precomputed by the frozen encoder (EncoderFeatureCache)
+        if any(param.requires_grad for param in model.vision.parameters()):
+            raise ValueError("features: precomputed encoder output given, but the image encoder trains "
+                             "(vision.trainable_blocks > 0); give images")  # fmt: skip
+        features = batch.features  # [b, t, v, 1+p, W]
+    else:
+        parts = []
+        if k:
+            with torch.no_grad():
+                parts.append(encode(batch.images[:, :k]))
+        parts.append(encode(batch.images[:, k:]))
+        features = torch.cat(parts, dim=1)  # [b, t, v, 1+p, W]
     tokens = model.representation.project(features.flatten(0, 2)).reshape(b, t_len, v, p, c)  # [b, t, v, p, c]
     prompt_tokens, prompt_mask, anchor = encode_window_prompt(model, batch, tokens[:, 0])
 

@@ -1,0 +1,112 @@
+#!/usr/bin/env bash
+# Train the embedded default from nothing: simulator data -> encoder pretraining -> imitation -> one DAgger
+# round -> fine-tuning -> export. Sized to fit about 90 minutes on two CPU cores (README, "Training").
+#
+# usage: scripts/train_default.sh OUT_DIR
+#
+# Each stage writes OUT_DIR/.done_<stage> when it finishes and is skipped on a rerun, so a killed run resumes
+# at the stage it was in; each stage's wall time is appended to OUT_DIR/timings.tsv. The model to ship is
+# OUT_DIR/export/uss-tiny.onnx (with its .text.onnx and .prompt.onnx beside it).
+#
+# UNTIL=STAGE stops after that stage (data_stt data_dt data_at vision base base_export dagger final export).
+# Sizes come from the environment (defaults: the shipped default's recipe); a smoke run sets them small.
+# Needs the four packages installed: pip install ./clients . ./export ./sim
+set -euo pipefail
+
+OUT=${1:?usage: scripts/train_default.sh OUT_DIR}
+STT_EPISODES=${STT_EPISODES:-40}
+DT_EPISODES=${DT_EPISODES:-100}
+AT_EPISODES=${AT_EPISODES:-70}
+DATA_SEED=${DATA_SEED:-0}
+VISION_STEPS=${VISION_STEPS:-1000}
+BASE_STEPS=${BASE_STEPS:-2400}
+DAGGER_DT=${DAGGER_DT:-10}
+DAGGER_STT=${DAGGER_STT:-6}
+DAGGER_AT=${DAGGER_AT:-4}
+DAGGER_SEED=${DAGGER_SEED:-500000}  # off the training seeds (0..) and the held-out evaluation seeds (1000000..)
+FINAL_STEPS=${FINAL_STEPS:-400}
+PORT=${PORT:-8765}
+THREADS=${THREADS:-2}
+PROGRESS=${PROGRESS:-}  # set to --no-progress for logs without bars
+
+mkdir -p "$OUT"
+OUT=$(cd "$OUT" && pwd)
+TIMINGS=$OUT/timings.tsv
+# Shared by every training stage: windows of 4 context + 4 loss frames, 6 per step.
+TRAIN_SHARED=(--batch-size 6 --loss-steps 4 --context-frames 4 --threads "$THREADS" --probe-windows 24
+              --cache "$OUT/cache" $PROGRESS)
+
+stage() {  # stage NAME COMMAND...: run COMMAND unless NAME is done; record its wall time
+  local name=$1
+  shift
+  if [[ -f $OUT/.done_$name ]]; then
+    echo "train_default: $name done before, skipped"
+    return
+  fi
+  echo "train_default: $name: $*"
+  local start=$SECONDS
+  "$@"
+  printf '%s\t%d\n' "$name" $((SECONDS - start)) >> "$TIMINGS"
+  touch "$OUT/.done_$name"
+  if [[ $name == "${UNTIL:-}" ]]; then
+    echo "train_default: stopped after $name (UNTIL=$UNTIL)"
+    exit 0
+  fi
+}
+
+rollouts() {  # rollouts MODEL.onnx DATA_DIR: the DAgger round's rollouts of a served model, two streams at once
+  local model=$1 out=$2 server status=0
+  uss-serve --model "$model" --port "$PORT" --threads 1 > "$OUT/serve.log" 2>&1 &
+  server=$!
+  trap 'kill $server 2>/dev/null || true' RETURN
+  for _ in $(seq 1 120); do
+    curl -sf "http://127.0.0.1:$PORT/v2/health/ready" > /dev/null && break
+    kill -0 $server 2>/dev/null || { echo "train_default: uss-serve exited, see $OUT/serve.log" >&2; return 1; }
+    sleep 1
+  done
+  local ws=ws://127.0.0.1:$PORT
+  uss-dagger --server "$ws" --out "$out" --split dt --episodes "$DAGGER_DT" --seed "$DAGGER_SEED" $PROGRESS &
+  local dt=$!
+  if (( DAGGER_STT > 0 )); then
+    uss-dagger --server "$ws" --out "$out" --split stt --episodes "$DAGGER_STT" --seed "$DAGGER_SEED" $PROGRESS \
+      || status=$?
+  fi
+  if (( DAGGER_AT > 0 )); then
+    uss-dagger --server "$ws" --out "$out" --split at --episodes "$DAGGER_AT" --seed "$DAGGER_SEED" $PROGRESS \
+      || status=$?
+  fi
+  wait $dt || status=$?
+  return $status
+}
+
+# 1. Teacher-labelled episodes of the three splits (each episode seed = DATA_SEED + i within its split).
+for split in stt dt at; do
+  count_var=${split^^}_EPISODES
+  if (( ${!count_var} > 0 )); then
+    stage "data_$split" uss-sim-data --out "$OUT/data" --split "$split" --episodes "${!count_var}" \
+      --seed "$DATA_SEED" --workers 2
+  fi
+done
+
+# 2. The image encoder's stand-in for PE-Spatial's pretraining, saved in PE's checkpoint layout.
+stage vision uss-pretrain-vision --data "$OUT/data" --out "$OUT/vision/pe_tiny.pt" --steps "$VISION_STEPS" \
+  --threads "$THREADS" --cache "$OUT/cache" $PROGRESS
+
+# 3. Imitation from scratch on the frozen encoder (switches explained in docs/ARCHITECTURE.md).
+stage base uss-train --config tiny --data "$OUT/data" --out "$OUT/base/uss.pt" --steps "$BASE_STEPS" \
+  --memory-length 4 --lr 1e-3 --backbone-lr-mult 1.0 --warmup 50 --seed 0 \
+  --vision-checkpoint "$OUT/vision/pe_tiny.pt" --trainable-blocks 0 --planner-init xavier \
+  --lambda-token 1.0 --petr-on-tokens --lambda-attn 0.5 --lambda-pos 1.0 "${TRAIN_SHARED[@]}"
+
+# 4. The DAgger round: the base model drives, the teacher labels every state it reaches.
+stage base_export uss-export --checkpoint "$OUT/base/uss.pt" --out "$OUT/base/uss-tiny.onnx"
+stage dagger rollouts "$OUT/base/uss-tiny.onnx" "$OUT/dagger"
+
+# 5. Fine-tuning on the teacher's episodes and the relabelled rollouts (weighted 2 : 1).
+stage final uss-train --init "$OUT/base/uss.pt" --data "$OUT/data" --data "$OUT/dagger" \
+  --data-weight 2 --data-weight 1 --out "$OUT/final/uss.pt" --steps "$FINAL_STEPS" --lr 3e-4 --warmup 20 \
+  --seed 1 "${TRAIN_SHARED[@]}"
+stage export uss-export --checkpoint "$OUT/final/uss.pt" --out "$OUT/export/uss-tiny.onnx"
+
+echo "train_default: done in $(awk -F'\t' '{s += $2} END {printf "%d min %d s", s / 60, s % 60}' "$TIMINGS")" \
+  "(stages: $TIMINGS); model: $OUT/export/uss-tiny.onnx"
