@@ -357,7 +357,7 @@ def collate(items: list[dict], prompt_type: str) -> WindowBatch:
         # Windows near an episode's start are shorter. Cut the others' oldest context frames (never frame 0,
         # the prompt frame) so the batch is rectangular; those windows then see a shorter memory.
         cut = []
-        for x, n in zip(items, length):
+        for x, n in zip(items, length, strict=True):
             keep = [0, *range(n - frames + 1, n)]
             drop = n - frames
             cut.append({**{k: (v[keep] if k in _PER_FRAME else v) for k, v in x.items()},

@@ -100,7 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--save-every", type=int, default=200, help="checkpoint every N steps (and at the end)")
     p.add_argument("--probe-windows", type=int, default=0,
                    help="windows of the input-dependence probe run at every checkpoint (0 = off; see probe())")
-    p.add_argument("--cache", type=Path, default=None, help="uncompressed frames and, with a frozen encoder, its features per episode (default: DATA/cache)")
+    p.add_argument("--cache", type=Path, default=None,
+                   help="uncompressed frames and, with a frozen encoder, its features (default: DATA/cache)")
     p.add_argument("--no-feature-cache", action="store_true",
                    help="run the frozen image encoder in every step instead of encoding each episode once into "
                         "the cache folder (same losses, about twice the step time; the cache is only used when "
