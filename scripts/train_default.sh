@@ -5,7 +5,7 @@
 # usage: scripts/train_default.sh OUT_DIR
 #
 # Each stage writes OUT_DIR/.done_<stage> when it finishes and is skipped on a rerun, so a killed run resumes
-# at the stage it was in; each stage's wall time is appended to OUT_DIR/timings.tsv. The model to ship is
+# at the stage it was in (a training stage from its last checkpoint); each stage's wall time is appended to OUT_DIR/timings.tsv. The model to ship is
 # OUT_DIR/export/uss-tiny.onnx (with its .text.onnx and .prompt.onnx beside it).
 #
 # UNTIL=STAGE stops after that stage (data_stt data_dt data_at vision base base_export dagger final export).
@@ -14,6 +14,7 @@
 set -euo pipefail
 
 OUT=${1:?usage: scripts/train_default.sh OUT_DIR}
+MAX_STEPS=${MAX_STEPS:-300}  # episode cap, 0.1 s steps (uss-sim-data's and uss-dagger's default)
 STT_EPISODES=${STT_EPISODES:-40}
 DT_EPISODES=${DT_EPISODES:-100}
 AT_EPISODES=${AT_EPISODES:-70}
@@ -58,22 +59,25 @@ rollouts() {  # rollouts MODEL.onnx DATA_DIR: the DAgger round's rollouts of a s
   local model=$1 out=$2 server status=0
   uss-serve --model "$model" --port "$PORT" --threads 1 > "$OUT/serve.log" 2>&1 &
   server=$!
-  trap 'kill $server 2>/dev/null || true' RETURN
+  # The server goes when this function returns, however it returns; the trap then removes itself.
+  trap "kill $server 2>/dev/null || true; trap - RETURN" RETURN
   for _ in $(seq 1 120); do
-    curl -sf "http://127.0.0.1:$PORT/v2/health/ready" > /dev/null && break
+    python -c 'import sys, urllib.request; urllib.request.urlopen(sys.argv[1], timeout=2)' \
+      "http://127.0.0.1:$PORT/v2/health/ready" 2> /dev/null && break
     kill -0 $server 2>/dev/null || { echo "train_default: uss-serve exited, see $OUT/serve.log" >&2; return 1; }
     sleep 1
   done
   local ws=ws://127.0.0.1:$PORT
-  uss-dagger --server "$ws" --out "$out" --split dt --episodes "$DAGGER_DT" --seed "$DAGGER_SEED" $PROGRESS &
+  uss-dagger --server "$ws" --out "$out" --split dt --episodes "$DAGGER_DT" --seed "$DAGGER_SEED" \
+    --max-steps "$MAX_STEPS" $PROGRESS &
   local dt=$!
   if (( DAGGER_STT > 0 )); then
-    uss-dagger --server "$ws" --out "$out" --split stt --episodes "$DAGGER_STT" --seed "$DAGGER_SEED" $PROGRESS \
-      || status=$?
+    uss-dagger --server "$ws" --out "$out" --split stt --episodes "$DAGGER_STT" --seed "$DAGGER_SEED" \
+      --max-steps "$MAX_STEPS" $PROGRESS || status=$?
   fi
   if (( DAGGER_AT > 0 )); then
-    uss-dagger --server "$ws" --out "$out" --split at --episodes "$DAGGER_AT" --seed "$DAGGER_SEED" $PROGRESS \
-      || status=$?
+    uss-dagger --server "$ws" --out "$out" --split at --episodes "$DAGGER_AT" --seed "$DAGGER_SEED" \
+      --max-steps "$MAX_STEPS" $PROGRESS || status=$?
   fi
   wait $dt || status=$?
   return $status
@@ -84,7 +88,7 @@ for split in stt dt at; do
   count_var=${split^^}_EPISODES
   if (( ${!count_var} > 0 )); then
     stage "data_$split" uss-sim-data --out "$OUT/data" --split "$split" --episodes "${!count_var}" \
-      --seed "$DATA_SEED" --workers 2
+      --seed "$DATA_SEED" --max-steps "$MAX_STEPS" --workers 2
   fi
 done
 
@@ -92,20 +96,24 @@ done
 stage vision uss-pretrain-vision --data "$OUT/data" --out "$OUT/vision/pe_tiny.pt" --steps "$VISION_STEPS" \
   --threads "$THREADS" --cache "$OUT/cache" $PROGRESS
 
-# 3. Imitation from scratch on the frozen encoder (switches explained in docs/ARCHITECTURE.md).
-stage base uss-train --config tiny --data "$OUT/data" --out "$OUT/base/uss.pt" --steps "$BASE_STEPS" \
-  --memory-length 4 --lr 1e-3 --backbone-lr-mult 1.0 --warmup 50 --seed 0 \
-  --vision-checkpoint "$OUT/vision/pe_tiny.pt" --trainable-blocks 0 --planner-init xavier \
-  --lambda-token 1.0 --petr-on-tokens --lambda-attn 0.5 --lambda-pos 1.0 "${TRAIN_SHARED[@]}"
+# 3. Imitation from scratch on the frozen encoder (switches explained in docs/ARCHITECTURE.md). A training
+#    stage killed part-way left its last checkpoint (every 100 steps): the rerun resumes it (--resume).
+BASE_START=(--config tiny --memory-length 4 --lr 1e-3 --backbone-lr-mult 1.0 --trainable-blocks 0
+            --vision-checkpoint "$OUT/vision/pe_tiny.pt" --planner-init xavier --lambda-token 1.0 --petr-on-tokens
+            --lambda-attn 0.5 --lambda-pos 1.0)
+[[ -f $OUT/base/uss.pt && ! -f $OUT/.done_base ]] && BASE_START=(--resume)
+stage base uss-train "${BASE_START[@]}" --data "$OUT/data" --out "$OUT/base/uss.pt" --steps "$BASE_STEPS" \
+  --warmup 50 --seed 0 "${TRAIN_SHARED[@]}"
 
 # 4. The DAgger round: the base model drives, the teacher labels every state it reaches.
 stage base_export uss-export --checkpoint "$OUT/base/uss.pt" --out "$OUT/base/uss-tiny.onnx"
 stage dagger rollouts "$OUT/base/uss-tiny.onnx" "$OUT/dagger"
 
 # 5. Fine-tuning on the teacher's episodes and the relabelled rollouts (weighted 2 : 1).
-stage final uss-train --init "$OUT/base/uss.pt" --data "$OUT/data" --data "$OUT/dagger" \
-  --data-weight 2 --data-weight 1 --out "$OUT/final/uss.pt" --steps "$FINAL_STEPS" --lr 3e-4 --warmup 20 \
-  --seed 1 "${TRAIN_SHARED[@]}"
+FINAL_START=(--init "$OUT/base/uss.pt" --lr 3e-4)
+[[ -f $OUT/final/uss.pt && ! -f $OUT/.done_final ]] && FINAL_START=(--resume)
+stage final uss-train "${FINAL_START[@]}" --data "$OUT/data" --data "$OUT/dagger" --data-weight 2 \
+  --data-weight 1 --out "$OUT/final/uss.pt" --steps "$FINAL_STEPS" --warmup 20 --seed 1 "${TRAIN_SHARED[@]}"
 stage export uss-export --checkpoint "$OUT/final/uss.pt" --out "$OUT/export/uss-tiny.onnx"
 
 echo "train_default: done in $(awk -F'\t' '{s += $2} END {printf "%d min %d s", s / 60, s % 60}' "$TIMINGS")" \
