@@ -21,11 +21,13 @@ AT_EPISODES=${AT_EPISODES:-70}
 DATA_SEED=${DATA_SEED:-0}
 VISION_STEPS=${VISION_STEPS:-1000}
 BASE_STEPS=${BASE_STEPS:-2800}
+BASE_WARMUP=${BASE_WARMUP:-50}
 DAGGER_DT=${DAGGER_DT:-10}
 DAGGER_STT=${DAGGER_STT:-6}
 DAGGER_AT=${DAGGER_AT:-4}
 DAGGER_SEED=${DAGGER_SEED:-500000}  # off the training seeds (0..) and the held-out evaluation seeds (1000000..)
 FINAL_STEPS=${FINAL_STEPS:-500}
+FINAL_WARMUP=${FINAL_WARMUP:-20}
 PORT=${PORT:-8765}
 THREADS=${THREADS:-2}
 PROGRESS=${PROGRESS:-}  # set to --no-progress for logs without bars
@@ -103,7 +105,7 @@ BASE_START=(--config tiny --memory-length 4 --lr 1e-3 --backbone-lr-mult 1.0 --t
             --lambda-attn 0.5 --lambda-pos 1.0)
 [[ -f $OUT/base/uss.pt && ! -f $OUT/.done_base ]] && BASE_START=(--resume)
 stage base uss-train "${BASE_START[@]}" --data "$OUT/data" --out "$OUT/base/uss.pt" --steps "$BASE_STEPS" \
-  --warmup 50 --seed 0 "${TRAIN_SHARED[@]}"
+  --warmup "$BASE_WARMUP" --seed 0 "${TRAIN_SHARED[@]}"
 
 # 4. The DAgger round: the base model drives, the teacher labels every state it reaches.
 stage base_export uss-export --checkpoint "$OUT/base/uss.pt" --out "$OUT/base/uss-tiny.onnx"
@@ -113,7 +115,8 @@ stage dagger rollouts "$OUT/base/uss-tiny.onnx" "$OUT/dagger"
 FINAL_START=(--init "$OUT/base/uss.pt" --lr 3e-4)
 [[ -f $OUT/final/uss.pt && ! -f $OUT/.done_final ]] && FINAL_START=(--resume)
 stage final uss-train "${FINAL_START[@]}" --data "$OUT/data" --data "$OUT/dagger" --data-weight 2 \
-  --data-weight 1 --out "$OUT/final/uss.pt" --steps "$FINAL_STEPS" --warmup 20 --seed 1 "${TRAIN_SHARED[@]}"
+  --data-weight 1 --out "$OUT/final/uss.pt" --steps "$FINAL_STEPS" --warmup "$FINAL_WARMUP" --seed 1 \
+  "${TRAIN_SHARED[@]}"
 stage export uss-export --checkpoint "$OUT/final/uss.pt" --out "$OUT/export/uss-tiny.onnx"
 
 echo "train_default: done in $(awk -F'\t' '{s += $2} END {printf "%d min %d s", s / 60, s % 60}' "$TIMINGS")" \

@@ -16,8 +16,8 @@ from uss_export.checkpoints import load_training_checkpoint
 
 SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "train_default.sh"
 SMALL = {"STT_EPISODES": "1", "DT_EPISODES": "2", "AT_EPISODES": "0", "MAX_STEPS": "12", "VISION_STEPS": "1",
-         "BASE_STEPS": "2", "DAGGER_DT": "1", "DAGGER_STT": "0", "DAGGER_AT": "0", "FINAL_STEPS": "2",
-         "THREADS": "1", "PROGRESS": "--no-progress"}  # fmt: skip
+         "BASE_STEPS": "2", "BASE_WARMUP": "1", "DAGGER_DT": "1", "DAGGER_STT": "0", "DAGGER_AT": "0",
+         "FINAL_STEPS": "2", "FINAL_WARMUP": "1", "THREADS": "1", "PROGRESS": "--no-progress"}  # fmt: skip
 STAGES = ["data_stt", "data_dt", "vision", "base", "base_export", "dagger", "final", "export"]
 
 
