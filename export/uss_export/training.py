@@ -74,17 +74,13 @@ class WindowBatch:
     def validate(self, cfg: USSConfig) -> None:
         if (self.images is None) == (self.features is None):
             raise ValueError("images, features: expected exactly one of them (pixels, or the encoder's output)")
-        pixels = self.images if self.images is not None else self.features
-        if pixels.dim() != 6 - (self.images is None):
-            want = "[b, t, v, 3, h, w]" if self.images is not None else "[b, t, v, 1 + p, W]"
-            raise ValueError(f"{'images' if self.images is not None else 'features'}: expected {want}, got "
-                             f"{list(pixels.shape)}")  # fmt: skip
-        b, t, v = pixels.shape[:3]
         hw = cfg.image_size
-        if self.images is not None:
-            check_input("images", self.images, (b, t, cfg.views, 3, hw, hw))
-        else:
-            check_input("features", self.features, (b, t, cfg.views, 1 + cfg.num_tokens, cfg.vision.width))
+        name, pixels, per_frame = (("images", self.images, (3, hw, hw)) if self.images is not None else
+                                   ("features", self.features, (1 + cfg.num_tokens, cfg.vision.width)))  # fmt: skip
+        if pixels.dim() != 3 + len(per_frame):
+            raise ValueError(f"{name}: expected [b, t, v, {', '.join(map(str, per_frame))}], got {list(pixels.shape)}")
+        b, t, v = pixels.shape[:3]
+        check_input(name, pixels, (b, t, cfg.views, *per_frame))
         check_input("waypoints", self.waypoints, (b, t, cfg.num_waypoints, 2))
         if self.visibility.shape != (b, t, v):
             raise ValueError(f"visibility: expected shape [{b}, {t}, {v}], got {list(self.visibility.shape)}")
