@@ -99,7 +99,7 @@ stage vision uss-pretrain-vision --data "$OUT/data" --out "$OUT/vision/pe_tiny.p
   --threads "$THREADS" --cache "$OUT/cache" $PROGRESS
 
 # 3. Imitation from scratch on the frozen encoder (switches explained in docs/ARCHITECTURE.md). A training
-#    stage killed part-way left its last checkpoint (every 100 steps): the rerun resumes it (--resume).
+#    stage killed part-way left its last checkpoint (every 200 steps): the rerun resumes it (--resume).
 BASE_START=(--config tiny --memory-length 4 --lr 1e-3 --backbone-lr-mult 1.0 --trainable-blocks 0
             --vision-checkpoint "$OUT/vision/pe_tiny.pt" --planner-init xavier --lambda-token 1.0 --petr-on-tokens
             --lambda-attn 0.5 --lambda-pos 1.0)
