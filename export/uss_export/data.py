@@ -78,6 +78,15 @@ def read_index(root: str | os.PathLike, splits: tuple[str, ...] | None = None) -
     return records
 
 
+def save_cache_array(path: Path, array: np.ndarray) -> None:
+    """Write a cache .npy atomically: a killed run never leaves a short file, and runs sharing a cache folder
+    write to their own temporary names."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp.npy")
+    np.save(tmp, array)
+    os.replace(tmp, path)
+
+
 class EpisodeStore:
     """Random access to the episodes of one or more dataset folders.
 
@@ -112,10 +121,7 @@ class EpisodeStore:
                 small = {k: data[k] for k in _EPISODE_KEYS if k != "frames"}
                 cache = self.cache_dir / f"{self.stamp(i)}.npy"
                 if not cache.is_file():
-                    cache.parent.mkdir(parents=True, exist_ok=True)
-                    tmp = cache.with_suffix(f".{os.getpid()}.tmp.npy")  # runs sharing a cache write apart
-                    np.save(tmp, data["frames"])
-                    os.replace(tmp, cache)  # atomic: a killed run never leaves a short cache file
+                    save_cache_array(cache, data["frames"])
             small["meta"] = json.loads(str(small["meta"]))
             small["prompt_text"] = str(small["prompt_text"])
             if small["meta"].get("format_version") != FORMAT_VERSION:

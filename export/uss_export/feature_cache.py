@@ -16,13 +16,12 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from .data import EpisodeStore, normalised_images
+from .data import EpisodeStore, normalised_images, save_cache_array
 from .model import USS
 
 _CHUNK_FRAMES = 16  # frames per encoder call (x views images): bounds the memory of encoding a long episode
@@ -79,8 +78,5 @@ class EncoderFeatureCache:
                 parts.append(out.unflatten(0, (images.shape[0], cfg.views)).to("cpu", torch.float32).numpy())
         finally:
             vision.train(was_training)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp.npy")  # runs sharing a cache write apart
-        np.save(tmp, np.concatenate(parts))
-        os.replace(tmp, path)  # atomic: a killed run never leaves a short file
+        save_cache_array(path, np.concatenate(parts))
         self.encoded += 1
