@@ -20,7 +20,7 @@ DT_EPISODES=${DT_EPISODES:-100}
 AT_EPISODES=${AT_EPISODES:-70}
 DATA_SEED=${DATA_SEED:-0}
 VISION_STEPS=${VISION_STEPS:-1000}
-BASE_STEPS=${BASE_STEPS:-2800}
+BASE_STEPS=${BASE_STEPS:-2200}
 BASE_WARMUP=${BASE_WARMUP:-50}
 DAGGER_DT=${DAGGER_DT:-10}
 DAGGER_STT=${DAGGER_STT:-6}
@@ -98,11 +98,12 @@ done
 stage vision uss-pretrain-vision --data "$OUT/data" --out "$OUT/vision/pe_tiny.pt" --steps "$VISION_STEPS" \
   --threads "$THREADS" --cache "$OUT/cache" $PROGRESS
 
-# 3. Imitation from scratch on the frozen encoder (switches explained in docs/ARCHITECTURE.md). A training
+# 3. Imitation from scratch on the frozen encoder (switches explained in docs/ARCHITECTURE.md; --command-input:
+#    the plan also reads the previous velocity command, "The last command" there). A training
 #    stage killed part-way left its last checkpoint (every 200 steps): the rerun resumes it (--resume).
 BASE_START=(--config tiny --memory-length 4 --lr 1e-3 --backbone-lr-mult 1.0 --trainable-blocks 0
             --vision-checkpoint "$OUT/vision/pe_tiny.pt" --planner-init xavier --lambda-token 1.0 --petr-on-tokens
-            --lambda-attn 0.5 --lambda-pos 1.0)
+            --lambda-attn 0.5 --lambda-pos 1.0 --command-input)
 [[ -f $OUT/base/uss.pt && ! -f $OUT/.done_base ]] && BASE_START=(--resume)
 stage base uss-train "${BASE_START[@]}" --data "$OUT/data" --out "$OUT/base/uss.pt" --steps "$BASE_STEPS" \
   --warmup "$BASE_WARMUP" --seed 0 "${TRAIN_SHARED[@]}"

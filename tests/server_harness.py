@@ -214,6 +214,8 @@ class Reference:
             "poses": self.poses[None],
             "geometry_valid": np.array([self.geometry]),
         }
+        if self.cfg.command_input:  # the command sent last, zeros before the first (and after reset / re-prompt)
+            feeds["last_command"] = np.asarray(np.zeros(3) if self.command is None else self.command, np.float32)[None]
         names = [o.name for o in self.step_g.get_outputs()]
         return dict(zip(names, self.step_g.run(names, feeds), strict=True))
 

@@ -39,6 +39,8 @@ STEP_INPUTS = (
     "poses",  # f32 [b, v, 7], camera-in-robot (x, y, z, qw, qx, qy, qz)
     "geometry_valid",  # bool [b], True when intrinsics and poses are real (enables the PETR 3D code)
 )
+# Only in a model with cfg.command_input (not the paper's contract; docs/ARCHITECTURE.md, "The last command"):
+LAST_COMMAND = "last_command"  # f32 [b, 3], the velocity command of the previous step (vx, vy m/s, yaw rate rad/s)
 STEP_OUTPUTS = (
     "waypoints",  # f32 [b, m, 2], robot frame, metres
     "presence_logits",  # f32 [b, v], one target-presence logit per view
@@ -158,6 +160,11 @@ class USSConfig:
     # vx, vy; the last one's bearing the yaw rate); the weights are normalised to mean 1 over the M waypoints, so
     # 1.0 is the paper's uniform L_wp exactly (docs/ARCHITECTURE.md, "Training at small scale").
     control_waypoint_weight: float = 1.0
+    # Not in the paper: the previous step's velocity command (robot frame: vx, vy m/s, yaw rate rad/s) is one
+    # more token of the waypoint decoder's context. The teacher matches the target's walking speed, which one
+    # frame does not show; at small scale the planner could not infer it from the memory frames
+    # (docs/ARCHITECTURE.md, "The last command"). The server feeds the command it sent last.
+    command_input: bool = False
     smoothl1_beta: float = 1.0  # not published; PyTorch's default
     ema_momentum: float = 0.996  # not published; BYOL/JEPA-style value for short trainings
     depth_bins: int = 64  # PETR depth bins
@@ -310,6 +317,11 @@ def _rotation_to_quaternion(r: np.ndarray) -> list[float]:
     return (q / np.linalg.norm(q)).tolist()
 
 
+def step_inputs(cfg: USSConfig) -> tuple[str, ...]:
+    """The step graph's input names for `cfg`: STEP_INPUTS, and LAST_COMMAND when cfg.command_input."""
+    return (*STEP_INPUTS, LAST_COMMAND) if cfg.command_input else STEP_INPUTS
+
+
 def example_step_inputs(cfg: USSConfig, batch: int = 1, seed: int = 0, filled: int = 3) -> dict[str, np.ndarray]:
     """Inputs of the step graph with `filled` memory slots written and a 3-token prompt."""
     rng = np.random.default_rng(seed)
@@ -329,6 +341,7 @@ def example_step_inputs(cfg: USSConfig, batch: int = 1, seed: int = 0, filled: i
         "intrinsics": np.tile(default_intrinsics(cfg), (b, v, 1)),
         "poses": np.tile(default_poses(v), (b, 1, 1)),
         "geometry_valid": np.ones((b,), dtype=bool),
+        **({LAST_COMMAND: rng.uniform(-0.5, 0.5, (b, 3)).astype(np.float32)} if cfg.command_input else {}),
     }
 
 

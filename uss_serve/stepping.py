@@ -230,7 +230,17 @@ class TrackState:
             "intrinsics": self.intrinsics[None],
             "poses": self.poses[None],
             "geometry_valid": np.array([self.geometry_valid]),
+            **self._command_feed(),
         }
+
+    def _command_feed(self) -> dict[str, np.ndarray]:
+        """A model with cfg.command_input reads the velocity command this session sent last ([1, 3]: vx, vy m/s,
+        yaw rate rad/s, robot frame); zeros before the first one and after a reset or re-prompt, as in training
+        (an episode's first frame)."""
+        if not self.engine.config.command_input:
+            return {}
+        last = np.zeros(3) if self.command is None else self.command
+        return {mc.LAST_COMMAND: np.asarray(last, dtype=np.float32)[None]}
 
     def prepare(self, request: StepRequest) -> Prepared:
         """Checks against the session's epoch and order, then decode and preprocess. Raises ProtocolError."""

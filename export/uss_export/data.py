@@ -119,6 +119,8 @@ class EpisodeStore:
                 if missing:
                     raise ValueError(f"{record.path}: missing {missing} (not a uss-sim-data episode)")
                 small = {k: data[k] for k in _EPISODE_KEYS if k != "frames"}
+                if "commands" in data.files:  # the executed commands: input of a command_input model
+                    small["commands"] = data["commands"]
                 cache = self.cache_dir / f"{self.stamp(i)}.npy"
                 if not cache.is_file():
                     save_cache_array(cache, data["frames"])
@@ -264,6 +266,11 @@ class WindowSampler:
             "target_position": torch.from_numpy(target_positions(ep, frames_idx)),  # [t, 2] metres, robot frame
             "context_frames": context,
         }
+        if cfg.command_input:  # [t, 3] (vx, vy, yaw rate) executed before each frame
+            if "commands" not in ep:
+                raise ValueError(f"{path}: no 'commands' array; a model with command_input needs the executed "
+                                 "commands (record the data with uss-sim-data or uss-dagger)")  # fmt: skip
+            out["last_command"] = torch.from_numpy(last_commands(ep, frames_idx))
         if prompt_type == "text":
             prompt = self.tokenizer.prompt(ep["prompt_text"], cfg.max_text_nouns)
             out["token_ids"] = torch.from_numpy(np.array(prompt.token_ids, dtype=np.int64))
@@ -293,6 +300,15 @@ def target_positions(ep: dict, frames_idx: list[int]) -> np.ndarray:
     robot = ep["robot_pose"][frames_idx].astype(np.float64)  # [t, 3] world (x, y, yaw)
     target = ep["target_pose"][frames_idx, None, :2].astype(np.float64)  # [t, 1, 2] world
     return world_to_robot_xy(robot, target)[:, 0].astype(np.float32)
+
+
+def last_commands(ep: dict, frames_idx: list[int]) -> np.ndarray:
+    """The velocity command executed before each frame (the one sent at the frame before; zeros at an episode's
+    frame 0, as the server's before its first reply): f32 [t, 3] (vx, vy m/s, yaw rate rad/s, robot frame).
+    The input of a model with cfg.command_input (docs/ARCHITECTURE.md, "The last command")."""
+    commands = ep["commands"].astype(np.float32)  # [T, 3], commands[i] driven from frame i to frame i + 1
+    idx = np.asarray(frames_idx)
+    return np.where((idx > 0)[:, None], commands[np.maximum(idx - 1, 0)], np.float32(0.0))
 
 
 def world_to_robot_xy(robot: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -349,7 +365,7 @@ def model_mask(mask: np.ndarray, size: int) -> np.ndarray:
 
 
 # Window keys with a time axis; a window has "images" or, from an encoder feature cache, "features".
-_PER_FRAME = ("images", "features", "waypoints", "visibility", "target_tokens", "target_position")
+_PER_FRAME = ("images", "features", "waypoints", "visibility", "target_tokens", "target_position", "last_command")
 
 
 def collate(items: list[dict], prompt_type: str) -> WindowBatch:

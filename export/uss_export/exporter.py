@@ -51,6 +51,10 @@ class GraphSpec:
     outputs: tuple[str, ...]
     example: str  # name of the model_config function producing example inputs
 
+    def input_names(self, cfg: mc.USSConfig) -> tuple[str, ...]:
+        """The graph's inputs for `cfg` (the step graph takes last_command too when cfg.command_input)."""
+        return mc.step_inputs(cfg) if self.suffix == "" else self.inputs
+
 
 GRAPHS = (
     GraphSpec("", StepGraph, mc.STEP_INPUTS, mc.STEP_OUTPUTS, "example_step_inputs"),
@@ -173,31 +177,33 @@ def _git_commit() -> str | None:
     return out.stdout.strip() or None
 
 
-def export_graph(wrapper: nn.Module, spec: GraphSpec, example: dict[str, np.ndarray], path: Path) -> None:
-    args = tuple(torch.from_numpy(np.ascontiguousarray(example[name])) for name in spec.inputs)
+def export_graph(wrapper: nn.Module, spec: GraphSpec, example: dict[str, np.ndarray], path: Path,
+                 inputs: tuple[str, ...]) -> None:  # fmt: skip
+    args = tuple(torch.from_numpy(np.ascontiguousarray(example[name])) for name in inputs)
     # Constant folding is left to ONNX Runtime at load time: the file then holds exactly the parameters
     # (and registered buffers) under their module names, which is what the weight-count checks read.
     torch.onnx.export(
         wrapper,
         args,
         str(path),
-        input_names=list(spec.inputs),
+        input_names=list(inputs),
         output_names=list(spec.outputs),
-        dynamic_axes={name: {0: "b"} for name in (*spec.inputs, *spec.outputs)},
+        dynamic_axes={name: {0: "b"} for name in (*inputs, *spec.outputs)},
         opset_version=OPSET,
         do_constant_folding=False,
         dynamo=False,
     )
 
 
-def check_parity(wrapper: nn.Module, spec: GraphSpec, example: dict[str, np.ndarray], path: Path, fp16: bool) -> float:
+def check_parity(wrapper: nn.Module, spec: GraphSpec, example: dict[str, np.ndarray], path: Path, fp16: bool,
+                 inputs: tuple[str, ...]) -> float:  # fmt: skip
     """Largest deviation of ONNX Runtime from eager on the example inputs; raises when out of tolerance."""
     import onnxruntime as ort
 
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    got = session.run(list(spec.outputs), {name: example[name] for name in spec.inputs})
+    got = session.run(list(spec.outputs), {name: example[name] for name in inputs})
     with torch.no_grad():
-        want = wrapper(*(torch.from_numpy(example[name]) for name in spec.inputs))
+        want = wrapper(*(torch.from_numpy(example[name]) for name in inputs))
     worst = 0.0
     for name, g, w in zip(spec.outputs, got, want, strict=True):
         w = w.numpy()
@@ -233,9 +239,10 @@ def export_model(model: USS, out: Path, provenance: dict, fp16: bool = False, ve
         wrapper = _Fp16Compute(spec.wrapper(half)) if step_fp16 else spec.wrapper(model)
         wrapper = wrapper.eval()
         example = getattr(mc, spec.example)(cfg)
-        export_graph(wrapper, spec, example, paths[spec.suffix])
+        inputs = spec.input_names(cfg)
+        export_graph(wrapper, spec, example, paths[spec.suffix], inputs)
         if verify:
-            dev = check_parity(wrapper, spec, example, paths[spec.suffix], step_fp16)
+            dev = check_parity(wrapper, spec, example, paths[spec.suffix], step_fp16, inputs)
             kind = "max abs" if step_fp16 else "max rel"
             print(f"  {paths[spec.suffix].name}: ONNX Runtime vs eager {kind} deviation {dev:.2e}", file=sys.stderr)
     main = onnx.load(str(paths[""]))

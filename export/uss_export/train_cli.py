@@ -81,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="planner Linear init (default: the config's)")
     p.add_argument("--petr-on-tokens", action="store_true",
                    help="add the PETR code to the fused tokens (keys and values), not to the keys only")
+    p.add_argument("--command-input", action="store_true",
+                   help="the waypoint decoder also reads the previous velocity command, not the paper's "
+                        "(docs/ARCHITECTURE.md, 'The last command'; the server feeds the command it sent last)")
     p.add_argument("--lambda-token", type=float, default=None,
                    help="weight of the auxiliary per-token target loss, not the paper's (default: the config's; "
                         "0 = the paper's objective exactly)")
@@ -142,6 +145,8 @@ def model_config(args: argparse.Namespace) -> USSConfig:
         changes["planner_init"] = args.planner_init
     if args.petr_on_tokens:
         changes["petr_on_tokens"] = True
+    if args.command_input:
+        changes["command_input"] = True
     if args.lambda_token is not None:
         if not args.lambda_token >= 0:
             raise ValueError(f"--lambda-token: expected >= 0, got {args.lambda_token}")
@@ -271,7 +276,8 @@ def run(args: argparse.Namespace) -> Path:
         fixed = {"--memory-length": args.memory_length,
                  "--no-world-model": args.no_world_model or None, "--lambda-token": args.lambda_token,
                  "--lambda-pos": args.lambda_pos,
-                 "--planner-init": args.planner_init, "--petr-on-tokens": args.petr_on_tokens or None}  # fmt: skip
+                 "--planner-init": args.planner_init, "--petr-on-tokens": args.petr_on_tokens or None,
+                 "--command-input": args.command_input or None}  # fmt: skip
         given = [k for k, v in fixed.items() if v is not None]
         if given:
             raise ValueError(f"--init: {', '.join(given)} cannot change the architecture of {args.init}")

@@ -65,6 +65,9 @@ class WindowBatch:
     # position loss; required when the model has a target_position_head, ignored otherwise.
     target_position: torch.Tensor | None = None
     features: torch.Tensor | None = None
+    # [b, t, 3] the velocity command executed before each frame (data.last_commands), the waypoint decoder's
+    # extra input in a model with cfg.command_input; required there, ignored otherwise.
+    last_command: torch.Tensor | None = None
 
     def to(self, device: torch.device | str) -> WindowBatch:
         """The same batch with every tensor on `device` (the sampler builds batches on the CPU)."""
@@ -97,6 +100,10 @@ class WindowBatch:
             check_input("target_tokens", self.target_tokens, (b, t, v, cfg.num_tokens))
         if self.target_position is not None:
             check_input("target_position", self.target_position, (b, t, 2))
+        if self.last_command is not None:
+            check_input("last_command", self.last_command, (b, t, 3))
+        elif cfg.command_input:
+            raise ValueError("last_command: required by a model that reads the previous command (command_input)")
         if self.prompt_view is not None:
             check_input("prompt_view", self.prompt_view, (b,), torch.int64)
             if bool(((self.prompt_view < 0) | (self.prompt_view >= v)).any()):
@@ -345,7 +352,8 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
         state, presence = out[:2]
         if token_head is not None:
             token_logits.append(token_head(out[2])[..., 0])  # [b, v, p]
-        plans.append(model.waypoint_head(state))  # [b, m, 2]
+        command = batch.last_command[:, t] if cfg.command_input else None  # [b, 3]
+        plans.append(model.waypoint_head(state, command))  # [b, m, 2]
         if position_head is not None:
             positions.append(position_head(state.flatten(1)))  # [b, 2]
         states.append(state)
