@@ -150,6 +150,8 @@ def test_errors_name_the_argument(straight, sim_data, tmp_path, capsys):
     assert "--out" in capsys.readouterr().err
     assert main([*base, "--out", str(straight), "--steps", "5", "--resume"]) == 2
     assert "'steps': (4, 5)" in capsys.readouterr().err
+    assert main([*base, "--out", str(straight), "--steps", "4", "--resume", "--lr", "0.5"]) == 2
+    assert "lr (saved, given)" in capsys.readouterr().err  # a resumed run keeps its settings, never silently
     assert main([*base, "--out", str(tmp_path / "x.pt"), "--steps", "4", "--resume"]) == 2
     assert "--resume" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "x.pt"), "--steps", "4", "--prompts", "text,scribble"]) == 2

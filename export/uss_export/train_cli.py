@@ -130,7 +130,12 @@ def with_trainable_blocks(vision: VisionConfig, blocks: int | None) -> VisionCon
 def model_config(args: argparse.Namespace) -> USSConfig:
     """The config named by --config with the command line's overrides applied."""
     cfg = get_config(args.config)
-    changes = {"vision": with_trainable_blocks(cfg.vision, args.trainable_blocks)}
+    return cfg.replace(vision=with_trainable_blocks(cfg.vision, args.trainable_blocks), **config_changes(args))
+
+
+def config_changes(args: argparse.Namespace) -> dict:
+    """The config fields the command line sets (--trainable-blocks aside), checked."""
+    changes = {}
     if args.lr is not None:
         changes["lr"] = args.lr
     if args.backbone_lr_mult is not None:
@@ -165,7 +170,7 @@ def model_config(args: argparse.Namespace) -> USSConfig:
         if not args.lambda_pos >= 0:
             raise ValueError(f"--lambda-pos: expected >= 0, got {args.lambda_pos}")
         changes["lambda_pos"] = args.lambda_pos
-    return cfg.replace(**changes)
+    return changes
 
 
 def side_paths(out: Path) -> tuple[Path, Path]:
@@ -271,6 +276,13 @@ def run(args: argparse.Namespace) -> Path:
     init = load_training_checkpoint(args.init) if args.init else None
     if resumed is not None:
         cfg = resumed.config
+        # A resumed run keeps its own settings: a flag that would change them is refused, not silently ignored.
+        conflicts = {f"{k} (saved, given)": (getattr(cfg, k), v) for k, v in config_changes(args).items()
+                     if getattr(cfg, k) != v}  # fmt: skip
+        if args.trainable_blocks is not None and args.trainable_blocks != cfg.vision.trainable_blocks:
+            conflicts["trainable_blocks (saved, given)"] = (cfg.vision.trainable_blocks, args.trainable_blocks)
+        if conflicts:
+            raise ValueError(f"--resume: the run continues with its own settings; these flags differ: {conflicts}")
     elif init is not None:
         # The architecture is the initial weights'; only the optimisation may change (e.g. a lower lr).
         fixed = {"--memory-length": args.memory_length,

@@ -73,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--noise", type=float, default=0.3, help="command noise on the executed action (labels stay "
                    "the teacher's), as a multiple of (0.25 m/s, 0.15 m/s, 0.3 rad/s)")
     p.add_argument("--workers", type=int, default=1, help="processes (each renders on one core)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (logs of long runs)")
     args = p.parse_args(argv)
     if args.episodes < 1 or args.seed < 0 or args.workers < 1 or args.noise < 0:
         p.error("--episodes and --workers must be >= 1, --seed and --noise >= 0")
@@ -94,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
         it = pool.imap_unordered(_one, seeds)
     steps = 0  # written by this run
     try:
-        for row in tqdm(it, total=len(seeds), desc=f"uss-sim-data {args.split}", unit="ep"):
+        bar = tqdm(it, total=len(seeds), desc=f"uss-sim-data {args.split}", unit="ep", disable=args.no_progress)
+        for row in bar:
             rows.append(row)
             steps += row[2]
             _write_index(args.out, args.split, cfg, rows)
