@@ -35,6 +35,9 @@ def test_the_plan_reads_the_last_command():
         still = model.step(**{**inputs, "last_command": torch.zeros(1, 3)}).waypoints
         moving = model.step(**{**inputs, "last_command": torch.tensor([[0.8, 0.0, 0.3]])}).waypoints
     assert not torch.allclose(still, moving)
+    with torch.no_grad():  # the yaw rate is not read: the turn must come from the images
+        turning = model.step(**{**inputs, "last_command": torch.tensor([[0.8, 0.0, -0.9]])}).waypoints
+    torch.testing.assert_close(turning, moving)
     with pytest.raises(TypeError, match="last_command"):
         model.step(**{**inputs, "last_command": None})
     plain = USS(mc.get_config("tiny")).eval()  # the paper's contract: no such input

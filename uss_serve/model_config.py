@@ -160,10 +160,10 @@ class USSConfig:
     # vx, vy; the last one's bearing the yaw rate); the weights are normalised to mean 1 over the M waypoints, so
     # 1.0 is the paper's uniform L_wp exactly (docs/ARCHITECTURE.md, "Training at small scale").
     control_waypoint_weight: float = 1.0
-    # Not in the paper: the previous step's velocity command (robot frame: vx, vy m/s, yaw rate rad/s) is one
-    # more token of the waypoint decoder's context. The teacher matches the target's walking speed, which one
-    # frame does not show; at small scale the planner could not infer it from the memory frames
-    # (docs/ARCHITECTURE.md, "The last command"). The server feeds the command it sent last.
+    # Not in the paper: the previous step's velocity command (graph input [b, 3], robot frame: vx, vy m/s, yaw
+    # rate rad/s; its (vx, vy) is read) is one more token of the waypoint decoder's context. The teacher matches
+    # the target's walking speed, which one frame does not show; at small scale the planner could not infer it
+    # from the memory frames (docs/ARCHITECTURE.md, "The last command"). The server feeds the command it sent last.
     command_input: bool = False
     smoothl1_beta: float = 1.0  # not published; PyTorch's default
     ema_momentum: float = 0.996  # not published; BYOL/JEPA-style value for short trainings
