@@ -90,7 +90,7 @@ for split in stt dt at; do
   count_var=${split^^}_EPISODES
   if (( ${!count_var} > 0 )); then
     stage "data_$split" uss-sim-data --out "$OUT/data" --split "$split" --episodes "${!count_var}" \
-      --seed "$DATA_SEED" --max-steps "$MAX_STEPS" --workers 2
+      --seed "$DATA_SEED" --max-steps "$MAX_STEPS" --workers 2 $PROGRESS
   fi
 done
 

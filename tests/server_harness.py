@@ -15,6 +15,7 @@ import math
 import os
 import re
 import shutil
+import socket
 import subprocess
 import sys
 import tempfile
@@ -58,6 +59,13 @@ def model_file() -> Path:
     if done.returncode != 0:
         raise RuntimeError(f"uss-export failed (install ./export, or set USS_TEST_MODEL):\n{done.stderr[-2000:]}")
     return out
+
+
+def free_port() -> int:
+    """A port free on loopback now, for a process under test that must be told its port (scripts)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def model_metadata(path: Path) -> dict:

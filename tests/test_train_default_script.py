@@ -6,12 +6,12 @@ stage cut short resumes from its checkpoint."""
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 from pathlib import Path
 
 import onnx
 import uss_sim  # noqa: F401  (before anything imports mujoco: it selects the offscreen backend)
+from server_harness import free_port
 from uss_export.checkpoints import load_training_checkpoint
 
 SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "train_default.sh"
@@ -19,12 +19,6 @@ SMALL = {"STT_EPISODES": "1", "DT_EPISODES": "2", "AT_EPISODES": "0", "MAX_STEPS
          "BASE_STEPS": "2", "BASE_WARMUP": "1", "DAGGER_DT": "1", "DAGGER_STT": "0", "DAGGER_AT": "0",
          "FINAL_STEPS": "2", "FINAL_WARMUP": "1", "THREADS": "1", "PROGRESS": "--no-progress"}  # fmt: skip
 STAGES = ["data_stt", "data_dt", "vision", "base", "base_export", "dagger", "final", "export"]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def run(out: Path) -> subprocess.CompletedProcess:

@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# Evaluate a model closed-loop through a real uss-serve, in blocks of 10 held-out episodes, two at a time.
+#
+# usage: scripts/evaluate_model.sh MODEL.onnx OUT_DIR CELL...
+#   CELL is SPLIT:PROMPT:SEED (e.g. dt:box:1000000 runs seeds 1000000..1000009 of DT with box prompts).
+#
+# Each block writes OUT_DIR/SPLIT_PROMPT_SEED.{md,json} (uss-eval's report) and is skipped on a rerun if that
+# report exists; at the end every report is pooled per cell into OUT_DIR/summary.{md,json} (uss-eval-summary).
+# Why a script: the README's evaluation tables are many such blocks, and they should be rerun exactly.
+# PORT (default 8790) and EPISODES (default 10) come from the environment.
+set -euo pipefail
+
+MODEL=${1:?usage: scripts/evaluate_model.sh MODEL.onnx OUT_DIR SPLIT:PROMPT:SEED...}
+OUT=${2:?usage: scripts/evaluate_model.sh MODEL.onnx OUT_DIR SPLIT:PROMPT:SEED...}
+shift 2
+(( $# > 0 )) || { echo "evaluate_model: name at least one SPLIT:PROMPT:SEED cell" >&2; exit 2; }
+PORT=${PORT:-8790}
+EPISODES=${EPISODES:-10}
+mkdir -p "$OUT"
+
+uss-serve --model "$MODEL" --port "$PORT" --threads 1 > "$OUT/serve.log" 2>&1 &
+server=$!
+trap 'kill $server 2>/dev/null || true' EXIT
+for _ in $(seq 1 120); do
+  python -c 'import sys, urllib.request; urllib.request.urlopen(sys.argv[1], timeout=2)' \
+    "http://127.0.0.1:$PORT/v2/health/ready" 2> /dev/null && break
+  kill -0 $server 2>/dev/null || { echo "evaluate_model: uss-serve exited, see $OUT/serve.log" >&2; exit 1; }
+  sleep 1
+done
+
+block() {  # block SPLIT:PROMPT:SEED
+  local split prompt seed
+  IFS=: read -r split prompt seed <<< "$1"
+  local table=$OUT/${split}_${prompt}_${seed}
+  [[ -f $table.json ]] && return 0
+  uss-eval --server "ws://127.0.0.1:$PORT" --split "$split" --prompt "$prompt" --episodes "$EPISODES" \
+    --seed "$seed" --table "$table" --no-progress > "$table.log" 2>&1
+  echo "evaluate_model: $split $prompt from $seed: $(tail -n 1 "$table.md")"
+}
+
+status=0
+pending=()
+for cell in "$@"; do
+  block "$cell" &
+  pending+=($!)
+  if (( ${#pending[@]} == 2 )); then
+    for pid in "${pending[@]}"; do wait "$pid" || status=$?; done
+    pending=()
+  fi
+done
+for pid in "${pending[@]}"; do wait "$pid" || status=$?; done
+
+uss-eval-summary "$OUT"/*_*_*.json --out "$OUT/summary"
+exit $status
