@@ -35,7 +35,7 @@ block() {  # block SPLIT:PROMPT:SEED
   [[ -f $table.json ]] && return 0
   uss-eval --server "ws://127.0.0.1:$PORT" --split "$split" --prompt "$prompt" --episodes "$EPISODES" \
     --seed "$seed" --table "$table" --no-progress > "$table.log" 2>&1
-  echo "evaluate_model: $split $prompt from $seed: $(tail -n 1 "$table.md")"
+  echo "evaluate_model: $split $prompt from $seed: $(sed -n 5p "$table.md")"  # the table's one row
 }
 
 status=0

@@ -9,7 +9,7 @@
 # OUT_DIR/export/uss-tiny.onnx (with its .text.onnx and .prompt.onnx beside it).
 #
 # UNTIL=STAGE stops after that stage (data_stt data_dt data_at vision base base_export dagger final export).
-# Sizes come from the environment (defaults: the shipped default's recipe); a smoke run sets them small.
+# Sizes come from the environment (defaults: the one-run recipe of README, "Training"); a smoke run sets them small.
 # Needs the four packages installed: pip install ./clients . ./export ./sim
 set -euo pipefail
 
@@ -98,12 +98,15 @@ done
 stage vision uss-pretrain-vision --data "$OUT/data" --out "$OUT/vision/pe_tiny.pt" --steps "$VISION_STEPS" \
   --threads "$THREADS" --cache "$OUT/cache" $PROGRESS
 
-# 3. Imitation from scratch on the frozen encoder (switches explained in docs/ARCHITECTURE.md; --command-input:
-#    the plan also reads the previous velocity command, "The last command" there). A training
+# 3. Imitation from scratch on the frozen encoder (switches explained in docs/ARCHITECTURE.md). A training
 #    stage killed part-way left its last checkpoint (every 200 steps): the rerun resumes it (--resume).
+#    COMMAND_INPUT=1 adds --command-input, session 7's experiment (the plan also reads the previous velocity
+#    command): its probe loss is far lower, but closed loop it copies its own speed and fails ("The last
+#    command" there), so it is off.
 BASE_START=(--config tiny --memory-length 4 --lr 1e-3 --backbone-lr-mult 1.0 --trainable-blocks 0
             --vision-checkpoint "$OUT/vision/pe_tiny.pt" --planner-init xavier --lambda-token 1.0 --petr-on-tokens
-            --lambda-attn 0.5 --lambda-pos 1.0 --command-input)
+            --lambda-attn 0.5 --lambda-pos 1.0)
+[[ ${COMMAND_INPUT:-0} == 1 ]] && BASE_START+=(--command-input)
 [[ -f $OUT/base/uss.pt && ! -f $OUT/.done_base ]] && BASE_START=(--resume)
 stage base uss-train "${BASE_START[@]}" --data "$OUT/data" --out "$OUT/base/uss.pt" --steps "$BASE_STEPS" \
   --warmup "$BASE_WARMUP" --seed 0 "${TRAIN_SHARED[@]}"
