@@ -9,6 +9,7 @@
 # Why a script: the README's evaluation tables are many such blocks, and they should be rerun exactly.
 # PORT (default 8790) and EPISODES (default 10) come from the environment.
 set -euo pipefail
+source "$(dirname "$0")/serve_model.sh"
 
 MODEL=${1:?usage: scripts/evaluate_model.sh MODEL.onnx OUT_DIR SPLIT:PROMPT:SEED...}
 OUT=${2:?usage: scripts/evaluate_model.sh MODEL.onnx OUT_DIR SPLIT:PROMPT:SEED...}
@@ -18,15 +19,10 @@ PORT=${PORT:-8790}
 EPISODES=${EPISODES:-10}
 mkdir -p "$OUT"
 
-uss-serve --model "$MODEL" --port "$PORT" --threads 1 > "$OUT/serve.log" 2>&1 &
-server=$!
-trap 'kill $server 2>/dev/null || true' EXIT
-for _ in $(seq 1 120); do
-  python -c 'import sys, urllib.request; urllib.request.urlopen(sys.argv[1], timeout=2)' \
-    "http://127.0.0.1:$PORT/v2/health/ready" 2> /dev/null && break
-  kill -0 $server 2>/dev/null || { echo "evaluate_model: uss-serve exited, see $OUT/serve.log" >&2; exit 1; }
-  sleep 1
-done
+status=0
+serve_model "$MODEL" "$PORT" "$OUT/serve.log" || status=$?
+trap 'kill $SERVER_PID 2>/dev/null || true' EXIT
+(( status == 0 )) || exit 1
 
 block() {  # block SPLIT:PROMPT:SEED
   local split prompt seed
@@ -38,7 +34,6 @@ block() {  # block SPLIT:PROMPT:SEED
   echo "evaluate_model: $split $prompt from $seed: $(sed -n 5p "$table.md")"  # the table's one row
 }
 
-status=0
 pending=()
 for cell in "$@"; do
   block "$cell" &

@@ -12,6 +12,7 @@
 # Sizes come from the environment (defaults: the one-run recipe of README, "Training"); a smoke run sets them small.
 # Needs the four packages installed: pip install ./clients . ./export ./sim
 set -euo pipefail
+source "$(dirname "$0")/serve_model.sh"
 
 OUT=${1:?usage: scripts/train_default.sh OUT_DIR}
 MAX_STEPS=${MAX_STEPS:-300}  # episode cap, 0.1 s steps (uss-sim-data's and uss-dagger's default)
@@ -58,17 +59,11 @@ stage() {  # stage NAME COMMAND...: run COMMAND unless NAME is done; record its 
 }
 
 rollouts() {  # rollouts MODEL.onnx DATA_DIR: the DAgger round's rollouts of a served model, two streams at once
-  local model=$1 out=$2 server status=0
-  uss-serve --model "$model" --port "$PORT" --threads 1 > "$OUT/serve.log" 2>&1 &
-  server=$!
+  local model=$1 out=$2 status=0
+  serve_model "$model" "$PORT" "$OUT/serve.log" || status=$?
   # The server goes when this function returns, however it returns; the trap then removes itself.
-  trap "kill $server 2>/dev/null || true; trap - RETURN" RETURN
-  for _ in $(seq 1 120); do
-    python -c 'import sys, urllib.request; urllib.request.urlopen(sys.argv[1], timeout=2)' \
-      "http://127.0.0.1:$PORT/v2/health/ready" 2> /dev/null && break
-    kill -0 $server 2>/dev/null || { echo "train_default: uss-serve exited, see $OUT/serve.log" >&2; return 1; }
-    sleep 1
-  done
+  trap "kill $SERVER_PID 2>/dev/null || true; trap - RETURN" RETURN
+  (( status == 0 )) || return $status
   local ws=ws://127.0.0.1:$PORT
   uss-dagger --server "$ws" --out "$out" --split dt --episodes "$DAGGER_DT" --seed "$DAGGER_SEED" \
     --max-steps "$MAX_STEPS" $PROGRESS &
