@@ -164,6 +164,7 @@ class USSConfig:
     # rate rad/s; its (vx, vy) is read) is one more token of the waypoint decoder's context. The teacher matches
     # the target's walking speed, which one frame does not show; at small scale the planner could not infer it
     # from the memory frames (docs/ARCHITECTURE.md, "The last command"). The server feeds the command it sent last.
+    # Off in the default recipe: closed loop such a model repeats its own speed and fails (the same section).
     command_input: bool = False
     smoothl1_beta: float = 1.0  # not published; PyTorch's default
     ema_momentum: float = 0.996  # not published; BYOL/JEPA-style value for short trainings
