@@ -101,7 +101,11 @@ stage vision uss-pretrain-vision --data "$OUT/data" --out "$OUT/vision/pe_tiny.p
 BASE_START=(--config tiny --memory-length 4 --lr 1e-3 --backbone-lr-mult 1.0 --trainable-blocks 0
             --vision-checkpoint "$OUT/vision/pe_tiny.pt" --planner-init xavier --lambda-token 1.0 --petr-on-tokens
             --lambda-attn 0.5 --lambda-pos 1.0)
+#    COMMAND_DROPOUT=P (with COMMAND_INPUT=1) zeroes that command on a share P of the training frames of both
+#    training stages, the history dropout of "The last command" against copying it.
+COMMAND_DROPOUT=${COMMAND_DROPOUT:-0}
 [[ ${COMMAND_INPUT:-0} == 1 ]] && BASE_START+=(--command-input)
+TRAIN_SHARED+=(--command-dropout "$COMMAND_DROPOUT")
 [[ -f $OUT/base/uss.pt && ! -f $OUT/.done_base ]] && BASE_START=(--resume)
 stage base uss-train "${BASE_START[@]}" --data "$OUT/data" --out "$OUT/base/uss.pt" --steps "$BASE_STEPS" \
   --warmup "$BASE_WARMUP" --seed 0 "${TRAIN_SHARED[@]}"

@@ -8,9 +8,10 @@ import pytest
 import torch
 from server_harness import Reference, ServerProcess, WsClient, assert_result_matches, make_frames
 from uss_client import protocol as P
-from uss_export.data import last_commands
+from uss_export.data import drop_commands, last_commands
 from uss_export.exporter import export_model, read_metadata
 from uss_export.model import USS
+from uss_export.training import WindowBatch
 
 from uss_serve import model_config as mc
 from uss_serve.engine import Engine
@@ -25,6 +26,32 @@ def test_last_commands_are_the_commands_sent_before_each_frame():
     got = last_commands({"commands": commands}, [0, 1, 3, 4])
     np.testing.assert_array_equal(got, [[0, 0, 0], commands[0], commands[2], commands[3]])
     assert got.dtype == np.float32
+
+
+def _batch_with_commands(b: int = 4, t: int = 6) -> WindowBatch:
+    commands = torch.arange(1, b * t * 3 + 1, dtype=torch.float32).reshape(b, t, 3)  # no zero entry
+    return WindowBatch(images=None, waypoints=torch.zeros(b, t, 4, 2), visibility=torch.zeros(b, t, 3),
+                       intrinsics=torch.zeros(b, 3, 4), poses=torch.zeros(b, 3, 7),
+                       geometry_valid=torch.ones(b, dtype=torch.bool), prompt_type="box", last_command=commands)
+
+
+def test_command_dropout_zeroes_whole_frames_at_its_rate_and_is_a_function_of_seed_and_step():
+    batch = _batch_with_commands()
+    assert drop_commands(batch, 0.0, seed=0, step=0) is batch  # off: untouched
+    dropped = [drop_commands(batch, 0.3, seed=0, step=step).last_command for step in range(200)]
+    for got in dropped[:5]:  # a frame keeps its whole command or none of it
+        kept = got.ne(0).all(-1)
+        assert torch.equal(got.eq(0).all(-1), ~kept)
+        torch.testing.assert_close(got[kept], batch.last_command[kept])
+    share = float(torch.stack([got.eq(0).all(-1) for got in dropped]).float().mean())
+    assert 0.25 < share < 0.35  # 4,800 frames at p = 0.3
+    torch.testing.assert_close(drop_commands(batch, 0.3, seed=0, step=7).last_command, dropped[7])
+    assert not torch.equal(drop_commands(batch, 0.3, seed=1, step=7).last_command, dropped[7])
+    assert not torch.equal(dropped[7], dropped[8])
+    plain = WindowBatch(**{**batch.__dict__, "last_command": None})  # a model without the input
+    assert drop_commands(plain, 0.3, seed=0, step=0) is plain
+    with pytest.raises(ValueError, match="0 <= p < 1"):
+        drop_commands(batch, 1.0, seed=0, step=0)
 
 
 def test_the_plan_reads_the_last_command():

@@ -101,6 +101,25 @@ def test_another_seed_gives_other_weights(straight, sim_data, tmp_path):
     assert not torch.equal(_state(out)["representation.proj.weight"], _state(straight)["representation.proj.weight"])
 
 
+def test_command_dropout_trains_a_command_input_model_only(sim_data, tmp_path, capsys):
+    base = ["--data", str(sim_data), "--steps", "2", "--seed", "0", "--command-input", *FAST]
+    plain, dropped = tmp_path / "cmd.pt", tmp_path / "cmd_drop.pt"
+    assert main([*base, "--out", str(plain)]) == 0
+    assert main([*base, "--out", str(dropped), "--command-dropout", "0.5"]) == 0
+    assert load_training_checkpoint(dropped).meta["recipe"]["command_dropout"] == 0.5
+    assert load_training_checkpoint(plain).meta["recipe"]["command_dropout"] == 0.0
+    # the same windows, some of their commands zeroed: the command embedding learns something else
+    key = "waypoint_head.command_embed.weight"
+    assert not torch.equal(_state(plain)[key], _state(dropped)[key])
+    assert main([*base, "--out", str(dropped), "--resume"]) == 2  # a resumed run keeps its own dropout
+    assert "'command_dropout': (0.5, 0.0)" in capsys.readouterr().err
+    no_input = ["--data", str(sim_data), "--steps", "2", *FAST, "--out", str(tmp_path / "x.pt")]
+    assert main([*no_input, "--command-dropout", "0.5"]) == 2
+    assert "--command-dropout: only for a model that reads the previous command" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "y.pt"), "--command-dropout", "1"]) == 2
+    assert "--command-dropout: expected 0 <= p < 1, got 1.0" in capsys.readouterr().err
+
+
 def test_init_keeps_the_architecture_and_takes_a_new_lr(straight, sim_data, tmp_path, capsys):
     out = tmp_path / "d.pt"
     base = ["--data", str(sim_data), "--init", str(straight), "--steps", "2", "--no-progress", "--loss-steps", "2"]

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -309,6 +309,21 @@ def last_commands(ep: dict, frames_idx: list[int]) -> np.ndarray:
     commands = ep["commands"].astype(np.float32)  # [T, 3], commands[i] driven from frame i to frame i + 1
     idx = np.asarray(frames_idx)
     return np.where((idx > 0)[:, None], commands[np.maximum(idx - 1, 0)], np.float32(0.0))
+
+
+def drop_commands(batch: WindowBatch, p: float, seed: int, step: int) -> WindowBatch:
+    """`batch` with each frame's previous command zeroed with probability p, as at an episode's frame 0.
+
+    History dropout against the copycat policy (docs/ARCHITECTURE.md, "The last command"): on a dropped frame
+    the plan must come from the images alone, so the image pathway is trained whatever the command explains.
+    Drawn from its own generator of (seed, step), so the windows drawn are the same with and without it."""
+    if not 0.0 <= p < 1.0:
+        raise ValueError(f"command dropout: expected 0 <= p < 1, got {p}")
+    if p == 0.0 or batch.last_command is None:
+        return batch
+    rng = np.random.default_rng([seed, step, 0xD50F])
+    keep = torch.from_numpy(rng.random(batch.last_command.shape[:2]) >= p)  # [b, t]
+    return replace(batch, last_command=batch.last_command * keep[..., None])
 
 
 def world_to_robot_xy(robot: np.ndarray, points: np.ndarray) -> np.ndarray:

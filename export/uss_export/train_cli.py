@@ -30,7 +30,7 @@ from uss_serve.model_config import PROMPT_TYPES, USSConfig, VisionConfig, get_co
 
 from .checkpoints import TrainingCheckpoint, load_training_checkpoint, save_training_checkpoint
 from .curves import plot_curves
-from .data import EpisodeStore, WindowSampler
+from .data import EpisodeStore, WindowSampler, drop_commands
 from .feature_cache import EncoderFeatureCache
 from .model import USS
 from .training import apply_freezing, build_optimizer, cosine_schedule, train_step, window_loss
@@ -38,7 +38,8 @@ from .training import apply_freezing, build_optimizer, cosine_schedule, train_st
 # Arguments that fix the run: a resumed run must repeat them, or its schedule and data would silently change.
 _PROBE_SEED = 0x9B0BE  # fixed probe windows, the same for every run and seed
 _RECIPE_KEYS = ("seed", "steps", "loss_steps", "context_frames", "batch_size", "warmup", "prompts", "splits", "data",
-                "data_weights")  # fmt: skip
+                "data_weights", "command_dropout")  # fmt: skip
+_RECIPE_DEFAULTS = {"command_dropout": 0.0}  # what a checkpoint saved before the key existed was trained with
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -84,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--command-input", action="store_true",
                    help="the waypoint decoder also reads the previous velocity command, not the paper's "
                         "(docs/ARCHITECTURE.md, 'The last command'; the server feeds the command it sent last)")
+    p.add_argument("--command-dropout", type=float, default=0.0,
+                   help="with a --command-input model: share of training frames whose previous command is zeroed "
+                        "(history dropout against copying it; 0 = off; allowed with --init; the probe never drops)")
     p.add_argument("--lambda-token", type=float, default=None,
                    help="weight of the auxiliary per-token target loss, not the paper's (default: the config's; "
                         "0 = the paper's objective exactly)")
@@ -243,7 +247,8 @@ def _recipe(args: argparse.Namespace, steps: int, warmup: int, prompts: tuple[st
     return {"seed": args.seed, "steps": steps, "loss_steps": args.loss_steps, "context_frames": args.context_frames,
             "batch_size": args.batch_size,
             "warmup": warmup, "prompts": list(prompts), "splits": None if splits is None else list(splits),
-            "data": [str(d.resolve()) for d in args.data], "data_weights": args.data_weight}  # fmt: skip
+            "data": [str(d.resolve()) for d in args.data], "data_weights": args.data_weight,
+            "command_dropout": args.command_dropout}  # fmt: skip
 
 
 def _parse_list(value: str, allowed: tuple[str, ...] | None, name: str) -> tuple[str, ...]:
@@ -301,6 +306,10 @@ def run(args: argparse.Namespace) -> Path:
         cfg = cfg.replace(vision=with_trainable_blocks(cfg.vision, args.trainable_blocks))
     else:
         cfg = model_config(args)
+    if args.command_dropout and not cfg.command_input:
+        raise ValueError("--command-dropout: only for a model that reads the previous command (--command-input)")
+    if not 0.0 <= args.command_dropout < 1.0:
+        raise ValueError(f"--command-dropout: expected 0 <= p < 1, got {args.command_dropout}")
 
     cache = args.cache or (args.data[0] / "cache")
     store = EpisodeStore(args.data, cache, splits)
@@ -316,6 +325,7 @@ def run(args: argparse.Namespace) -> Path:
     recipe = _recipe(args, steps, warmup, prompts, splits)
     if resumed is not None:
         saved = resumed.meta.get("recipe", {})
+        saved = {**_RECIPE_DEFAULTS, **saved}
         differ = {k: (saved.get(k), recipe[k]) for k in _RECIPE_KEYS if saved.get(k) != recipe[k]}
         if differ:
             raise ValueError(f"--resume: arguments differ from the run being resumed (saved, given): {differ}")
@@ -394,7 +404,8 @@ def run(args: argparse.Namespace) -> Path:
         stop = steps if args.stop_after is None else min(steps, start + args.stop_after)
         for step in range(start, stop):
             prompt_type = prompts[step % len(prompts)]
-            batch = sampler.sample(args.seed, step, prompt_type).to(device)
+            batch = sampler.sample(args.seed, step, prompt_type)
+            batch = drop_commands(batch, args.command_dropout, args.seed, step).to(device)
             out = train_step(model, batch, optimizer, scheduler)
             row = {"step": step, "prompt": prompt_type, **out}
             history.append(row)
