@@ -113,3 +113,20 @@ def test_a_served_session_feeds_the_command_it_sent_last(command_model):
         frames = make_frames(views, 9)
         got = ws.request(P.step_message(frames, timestamp=12.0, seq=1, epoch=1))
         assert_result_matches(got, ref.step(frames, 12.0))
+
+
+def test_command_feed_zeros_serves_the_image_pathway_alone(command_model):
+    """`uss-serve --command-feed zeros`: every step equals the reference fed a zero command, which the default
+    feed does not (the test above), so the switch really changes what the model reads."""
+    views = _config().views
+    forgetful = Reference(command_model)
+    prompt = P.point_prompt(80, 60)
+    with ServerProcess("--command-feed", "zeros", model=command_model) as server, WsClient(server) as ws:
+        frames = make_frames(views, 0)
+        reply = ws.request(P.start_message(prompt, frames, timestamp=10.0))
+        assert_result_matches(reply["result"], forgetful.open(prompt, frames, 10.0))
+        for i in range(1, 4):
+            frames = make_frames(views, i)
+            got = ws.request(P.step_message(frames, timestamp=10.0 + 0.1 * i, seq=i, epoch=0))
+            forgetful.command = None
+            assert_result_matches(got, forgetful.step(frames, 10.0 + 0.1 * i))

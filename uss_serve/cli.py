@@ -15,7 +15,7 @@ from uss_client import protocol as P
 from uss_serve import core
 from uss_serve.app import create_app
 from uss_serve.engine import Engine, ModelError
-from uss_serve.settings import DEFAULT_MODEL, Settings, VelocityLimits
+from uss_serve.settings import COMMAND_FEEDS, DEFAULT_MODEL, Settings, VelocityLimits
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -73,6 +73,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=d.batch_max,
         help="step up to this many waiting sessions in one batched graph call (useful on a GPU)",
     )
+    p.add_argument(
+        "--command-feed",
+        default=d.command_feed,
+        choices=COMMAND_FEEDS,
+        help="what a model trained with uss-train --command-input reads as the previous velocity command: "
+        "'sent', the command this session sent last (as trained); 'zeros', none ever (its image pathway alone, "
+        "an evaluation ablation; docs/ARCHITECTURE.md, 'The last command'); other models ignore it",
+    )
     lim = p.add_argument_group("velocity limits (robot frame: +x forward, +y left, +yaw counter-clockwise)")
     lim.add_argument("--max-forward", type=float, default=v.max_forward, help="m/s")
     lim.add_argument("--max-backward", type=float, default=v.max_backward, help="m/s (0 = never reverse)")
@@ -112,6 +120,7 @@ def _settings(args: argparse.Namespace) -> Settings:
         max_payload_bytes=args.max_payload_bytes,
         batch_max=args.batch_max,
         velocity=limits,
+        command_feed=args.command_feed,
     )
 
 

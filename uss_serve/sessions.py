@@ -318,7 +318,7 @@ class SessionManager:
                 "too_many_sessions",
                 f"the server holds its maximum of {self.settings.max_sessions} sessions; close one first",
             )
-        session = Session(self, TrackState(self.engine, self.settings.velocity))
+        session = Session(self, TrackState(self.engine, self.settings.velocity, self.settings.command_feed))
         self._sessions[session.id] = session
         self.metrics.sessions.set(len(self._sessions))
         if bind is not None:

@@ -174,11 +174,13 @@ class Prepared:
 class TrackState:
     """Memory bank, prompt, geometry, previous plan and command of one session."""
 
-    def __init__(self, engine: Engine, limits: VelocityLimits) -> None:
+    def __init__(self, engine: Engine, limits: VelocityLimits, command_feed: str = "sent") -> None:
+        """command_feed: what a model with cfg.command_input reads (Settings.command_feed)."""
         cfg = engine.config
         self.engine = engine
         self.cfg = cfg
         self.limits = limits
+        self.command_feed = command_feed
         self.bank = core.MemoryBank(cfg.views, cfg.memory_length, cfg.num_tokens, cfg.dim, "float32")
         self.images = np.empty((1, cfg.views, 3, cfg.image_size, cfg.image_size), np.float32)  # reused buffer
         self.prompt: EncodedPrompt | None = None
@@ -236,10 +238,10 @@ class TrackState:
     def _command_feed(self) -> dict[str, np.ndarray]:
         """A model with cfg.command_input reads the velocity command this session sent last ([1, 3]: vx, vy m/s,
         yaw rate rad/s, robot frame); zeros before the first one and after a reset or re-prompt, as in training
-        (an episode's first frame)."""
+        (an episode's first frame). With command_feed "zeros", zeros always (the model's image pathway alone)."""
         if not self.engine.config.command_input:
             return {}
-        last = np.zeros(3) if self.command is None else self.command
+        last = np.zeros(3) if self.command is None or self.command_feed == "zeros" else self.command
         return {mc.LAST_COMMAND: np.asarray(last, dtype=np.float32)[None]}
 
     def prepare(self, request: StepRequest) -> Prepared:
