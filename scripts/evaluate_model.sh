@@ -7,7 +7,8 @@
 # Each block writes OUT_DIR/SPLIT_PROMPT_SEED.{md,json} (uss-eval's report) and is skipped on a rerun if that
 # report exists; at the end every report is pooled per cell into OUT_DIR/summary.{md,json} (uss-eval-summary).
 # Why a script: the README's evaluation tables are many such blocks, and they should be rerun exactly.
-# PORT (default 8790) and EPISODES (default 10) come from the environment.
+# PORT (default 8790), EPISODES (default 10) and SERVE_ARGS (more uss-serve arguments, split on spaces, e.g.
+# "--command-feed zeros") come from the environment.
 set -euo pipefail
 source "$(dirname "$0")/serve_model.sh"
 
@@ -20,7 +21,8 @@ EPISODES=${EPISODES:-10}
 mkdir -p "$OUT"
 
 status=0
-serve_model "$MODEL" "$PORT" "$OUT/serve.log" || status=$?
+# shellcheck disable=SC2086  # SERVE_ARGS is a list of words
+serve_model "$MODEL" "$PORT" "$OUT/serve.log" ${SERVE_ARGS:-} || status=$?
 trap 'kill $SERVER_PID 2>/dev/null || true' EXIT
 (( status == 0 )) || exit 1
 

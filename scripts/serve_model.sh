@@ -1,11 +1,12 @@
 # Sourced by the scripts that drive a served model (train_default.sh's DAgger round, evaluate_model.sh).
 #
-# serve_model MODEL.onnx PORT LOG: start uss-serve on 127.0.0.1:PORT in the background (its pid in SERVER_PID,
-# its output in LOG) and wait until it is ready; return 1 with a message if it exits first or is not ready
+# serve_model MODEL.onnx PORT LOG [ARG...]: start uss-serve on 127.0.0.1:PORT in the background (its pid in
+# SERVER_PID, its output in LOG; ARGs go to uss-serve) and wait until it is ready; return 1 with a message if it exits first or is not ready
 # within 120 s. The caller stops it (kill "$SERVER_PID") in every case.
 serve_model() {
   local model=$1 port=$2 log=$3
-  uss-serve --model "$model" --port "$port" --threads 1 > "$log" 2>&1 &
+  shift 3
+  uss-serve --model "$model" --port "$port" --threads 1 "$@" > "$log" 2>&1 &
   SERVER_PID=$!
   for _ in $(seq 1 120); do
     python -c 'import sys, urllib.request; urllib.request.urlopen(sys.argv[1], timeout=2)' \

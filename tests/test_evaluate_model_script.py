@@ -52,3 +52,13 @@ def test_a_summary_of_two_models_is_refused(tmp_path):
     done = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "expected the cells of one model" in done.stderr
     assert not (tmp_path / "ev.json").exists()
+
+
+def test_serve_args_reach_uss_serve(tmp_path):
+    """SERVE_ARGS are uss-serve's own arguments: a wrong one stops the script before any episode runs."""
+    env = {**os.environ, "PORT": str(free_port()), "SERVE_ARGS": "--command-feed sometimes"}
+    command = ["bash", str(SCRIPTS / "evaluate_model.sh"), str(DEFAULT_MODEL), str(tmp_path / "e"), "stt:box:1000007"]
+    done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode != 0 and "uss-serve exited before it was ready" in done.stderr
+    assert "invalid choice: 'sometimes'" in (tmp_path / "e" / "serve.log").read_text()
+    assert not list((tmp_path / "e").glob("*.json"))
