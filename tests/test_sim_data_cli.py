@@ -28,10 +28,21 @@ def test_rerun_skips_listed_seeds_and_index_lists_all(tmp_path, capsys):
     assert not list(tmp_path.glob("*.tmp"))
 
 
-def test_rerun_with_other_settings_is_refused(tmp_path):
+def test_rerun_with_other_settings_is_refused(tmp_path, capsys):
     assert sim_data_main(["--out", str(tmp_path), "--episodes", "1", *ARGS]) == 0
     with pytest.raises(SystemExit, match="other settings"):
         sim_data_main(["--out", str(tmp_path), "--episodes", "1", *ARGS, "--noise", "0.5"])
+    with pytest.raises(SystemExit, match="other settings"):
+        sim_data_main(["--out", str(tmp_path), "--episodes", "1", *ARGS, "--turn-away", "0.1"])
+    # an index written before --turn-away existed was recorded without turn-aways, and is continued as such
+    path = tmp_path / "index_stt.json"
+    index = json.loads(path.read_text())
+    assert index.pop("turn_away") == 0.0
+    path.write_text(json.dumps(index))
+    assert sim_data_main(["--out", str(tmp_path), "--episodes", "1", *ARGS]) == 0
+    with pytest.raises(SystemExit):
+        sim_data_main(["--out", str(tmp_path / "x"), "--episodes", "1", *ARGS, "--turn-away", "2"])
+    assert "--turn-away: expected a chance per step in [0, 1], got 2.0" in capsys.readouterr().err
 
 
 def test_relabel_turns_only_the_last_waypoint_to_the_target(tmp_path, capsys):

@@ -1,6 +1,8 @@
 """The teacher tracker: near-perfect on STT, labels that are motions the robot can make, and the dataset
 writer's episodes read back as documented in sim/README.md."""
 
+import json
+
 import numpy as np
 import pytest
 from uss_sim import SimRobot, aggregate
@@ -82,3 +84,21 @@ def test_teacher_yaw_label_points_at_the_target_now():
             robot.apply(*TeacherPolicy(teacher).act(robot).command)
     finally:
         robot.close()
+
+
+def test_turn_away_holds_the_yaw_rate_and_puts_the_target_in_a_side_camera():
+    robot = SimRobot(views=3, image_size=32, max_steps=150, render_frames=False)
+    try:
+        plain = record_episode(robot, seed=3, split="dt", noise=0.0)
+        turned = record_episode(robot, seed=3, split="dt", noise=0.0, turn_away=0.05)
+        with pytest.raises(ValueError, match=r"turn_away must be a chance per step in \[0, 1\]"):
+            record_episode(robot, 0, "stt", turn_away=1.5)
+    finally:
+        robot.close()
+    held = np.isclose(np.abs(turned["commands"][:, 2]), 0.8)  # the executed command, after the base's clamp
+    runs = np.diff(np.flatnonzero(np.diff(np.concatenate([[0], held.astype(int), [0]]))))[::2]  # lengths held
+    assert len(runs) >= 2 and all(8 <= n <= 15 for n in runs[:-1]), runs  # the last may be cut by the episode end
+    assert not np.allclose(turned["teacher_commands"][held, 2], turned["commands"][held, 2])  # labels: the teacher's
+    side = [int((~ep["visibility"][:, 0] & ep["visibility"].any(1)).sum()) for ep in (plain, turned)]
+    assert side[1] > side[0], side
+    assert json.loads(str(turned["meta"]))["turn_away"] == 0.05
