@@ -324,8 +324,7 @@ def run(args: argparse.Namespace) -> Path:
     warmup = args.warmup if args.warmup is not None else max(1, steps * 3 // 100)
     recipe = _recipe(args, steps, warmup, prompts, splits)
     if resumed is not None:
-        saved = resumed.meta.get("recipe", {})
-        saved = {**_RECIPE_DEFAULTS, **saved}
+        saved = {**_RECIPE_DEFAULTS, **resumed.meta.get("recipe", {})}
         differ = {k: (saved.get(k), recipe[k]) for k in _RECIPE_KEYS if saved.get(k) != recipe[k]}
         if differ:
             raise ValueError(f"--resume: arguments differ from the run being resumed (saved, given): {differ}")
