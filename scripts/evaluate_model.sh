@@ -19,6 +19,14 @@ shift 2
 PORT=${PORT:-8790}
 EPISODES=${EPISODES:-10}
 mkdir -p "$OUT"
+# A rerun skips the blocks already in OUT_DIR, so it must serve the model as they were served: the reports of
+# two server settings would otherwise be pooled as one model's.
+if [[ -f $OUT/serve_args && $(cat "$OUT/serve_args") != "${SERVE_ARGS:-}" ]]; then
+  echo "evaluate_model: $OUT was evaluated with SERVE_ARGS='$(cat "$OUT/serve_args")', not '${SERVE_ARGS:-}';" \
+    "use another OUT_DIR" >&2
+  exit 2
+fi
+printf '%s' "${SERVE_ARGS:-}" > "$OUT/serve_args"
 
 status=0
 # shellcheck disable=SC2086  # SERVE_ARGS is a list of words

@@ -62,3 +62,6 @@ def test_serve_args_reach_uss_serve(tmp_path):
     assert done.returncode != 0 and "uss-serve exited before it was ready" in done.stderr
     assert "invalid choice: 'sometimes'" in (tmp_path / "e" / "serve.log").read_text()
     assert not list((tmp_path / "e").glob("*.json"))
+    # the folder now belongs to those arguments: a rerun with others would pool unlike reports, so it is refused
+    other = subprocess.run(command, env={**env, "SERVE_ARGS": ""}, capture_output=True, text=True, timeout=300)
+    assert other.returncode == 2 and "was evaluated with SERVE_ARGS='--command-feed sometimes'" in other.stderr

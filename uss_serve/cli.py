@@ -79,7 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
         choices=COMMAND_FEEDS,
         help="what a model trained with uss-train --command-input reads as the previous velocity command: "
         "'sent', the command this session sent last (as trained); 'zeros', none ever (its image pathway alone, "
-        "an evaluation ablation; docs/ARCHITECTURE.md, 'The last command'); other models ignore it",
+        "an evaluation ablation; docs/ARCHITECTURE.md, 'History dropout, and the target in a side camera'); other "
+        "models ignore it",
     )
     lim = p.add_argument_group("velocity limits (robot frame: +x forward, +y left, +yaw counter-clockwise)")
     lim.add_argument("--max-forward", type=float, default=v.max_forward, help="m/s")

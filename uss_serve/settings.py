@@ -57,7 +57,8 @@ class Settings:
     velocity: VelocityLimits = VelocityLimits()
     # What a model that reads the previous command (cfg.command_input) is fed: "sent", the command this session
     # sent last (as it was trained); "zeros", none ever (its image pathway alone, as on a training frame whose
-    # command was dropped: the ablation of docs/ARCHITECTURE.md, "The last command"). Other models ignore it.
+    # command was dropped: the ablation of docs/ARCHITECTURE.md, "History dropout, and the target in a side
+    # camera"). Other models ignore it.
     command_feed: str = "sent"
 
     def __post_init__(self) -> None:
