@@ -8,7 +8,8 @@
 # at the stage it was in (a training stage from its last checkpoint); each stage's wall time is appended to OUT_DIR/timings.tsv. The model to ship is
 # OUT_DIR/export/uss-tiny.onnx (with its .text.onnx and .prompt.onnx beside it).
 #
-# UNTIL=STAGE stops after that stage (data_stt data_dt data_at vision base base_export dagger final export).
+# UNTIL=STAGE stops after that stage (data_stt data_dt data_at [turnaway_stt turnaway_dt turnaway_at] vision base
+# base_export dagger final export).
 # Sizes come from the environment (defaults: the one-run recipe of README, "Training"); a smoke run sets them small.
 # Needs the four packages installed: pip install ./clients . ./export ./sim
 set -euo pipefail
@@ -29,6 +30,16 @@ DAGGER_AT=${DAGGER_AT:-4}
 DAGGER_SEED=${DAGGER_SEED:-500000}  # off the training seeds (0..) and the held-out evaluation seeds (1000000..)
 FINAL_STEPS=${FINAL_STEPS:-500}
 FINAL_WARMUP=${FINAL_WARMUP:-20}
+# TURN_AWAY=P (> 0) adds a second data set from the start: episodes whose executed yaw is pushed off the
+# teacher's at chance P per step (uss-sim-data --turn-away), so the target passes into a side camera and the
+# teacher's label turns back to it ("The target in a side camera" in docs/ARCHITECTURE.md). Both training stages
+# draw it at TURN_AWAY_WEIGHT against the teacher's data at 2 (and the DAgger rollouts at 1).
+TURN_AWAY=${TURN_AWAY:-0}
+TURN_AWAY_STT=${TURN_AWAY_STT:-15}
+TURN_AWAY_DT=${TURN_AWAY_DT:-40}
+TURN_AWAY_AT=${TURN_AWAY_AT:-15}
+TURN_AWAY_SEED=${TURN_AWAY_SEED:-800000}  # off the training, DAgger and held-out seeds
+TURN_AWAY_WEIGHT=${TURN_AWAY_WEIGHT:-1}
 PORT=${PORT:-8765}
 THREADS=${THREADS:-2}
 PROGRESS=${PROGRESS:-}  # set to --no-progress for logs without bars
@@ -89,6 +100,22 @@ for split in stt dt at; do
   fi
 done
 
+if [[ $TURN_AWAY != 0 ]]; then
+  for split in stt dt at; do
+    count_var=TURN_AWAY_${split^^}
+    if (( ${!count_var} > 0 )); then
+      stage "turnaway_$split" uss-sim-data --out "$OUT/turnaway" --split "$split" --episodes "${!count_var}" \
+        --seed "$TURN_AWAY_SEED" --max-steps "$MAX_STEPS" --turn-away "$TURN_AWAY" --workers 2 $PROGRESS
+    fi
+  done
+  BASE_DATA=(--data "$OUT/data" --data "$OUT/turnaway" --data-weight 2 --data-weight "$TURN_AWAY_WEIGHT")
+  FINAL_DATA=(--data "$OUT/data" --data "$OUT/dagger" --data "$OUT/turnaway" --data-weight 2 --data-weight 1
+              --data-weight "$TURN_AWAY_WEIGHT")
+else
+  BASE_DATA=(--data "$OUT/data")
+  FINAL_DATA=(--data "$OUT/data" --data "$OUT/dagger" --data-weight 2 --data-weight 1)
+fi
+
 # 2. The image encoder's stand-in for PE-Spatial's pretraining, saved in PE's checkpoint layout.
 stage vision uss-pretrain-vision --data "$OUT/data" --out "$OUT/vision/pe_tiny.pt" --steps "$VISION_STEPS" \
   --threads "$THREADS" --cache "$OUT/cache" $PROGRESS
@@ -107,19 +134,18 @@ COMMAND_DROPOUT=${COMMAND_DROPOUT:-0}
 [[ ${COMMAND_INPUT:-0} == 1 ]] && BASE_START+=(--command-input)
 TRAIN_SHARED+=(--command-dropout "$COMMAND_DROPOUT")
 [[ -f $OUT/base/uss.pt && ! -f $OUT/.done_base ]] && BASE_START=(--resume)
-stage base uss-train "${BASE_START[@]}" --data "$OUT/data" --out "$OUT/base/uss.pt" --steps "$BASE_STEPS" \
+stage base uss-train "${BASE_START[@]}" "${BASE_DATA[@]}" --out "$OUT/base/uss.pt" --steps "$BASE_STEPS" \
   --warmup "$BASE_WARMUP" --seed 0 "${TRAIN_SHARED[@]}"
 
 # 4. The DAgger round: the base model drives, the teacher labels every state it reaches.
 stage base_export uss-export --checkpoint "$OUT/base/uss.pt" --out "$OUT/base/uss-tiny.onnx"
 stage dagger rollouts "$OUT/base/uss-tiny.onnx" "$OUT/dagger"
 
-# 5. Fine-tuning on the teacher's episodes and the relabelled rollouts (weighted 2 : 1).
+# 5. Fine-tuning on the teacher's episodes and the relabelled rollouts (weighted 2 : 1; with TURN_AWAY, 2 : 1 : W).
 FINAL_START=(--init "$OUT/base/uss.pt" --lr 3e-4)
 [[ -f $OUT/final/uss.pt && ! -f $OUT/.done_final ]] && FINAL_START=(--resume)
-stage final uss-train "${FINAL_START[@]}" --data "$OUT/data" --data "$OUT/dagger" --data-weight 2 \
-  --data-weight 1 --out "$OUT/final/uss.pt" --steps "$FINAL_STEPS" --warmup "$FINAL_WARMUP" --seed 1 \
-  "${TRAIN_SHARED[@]}"
+stage final uss-train "${FINAL_START[@]}" "${FINAL_DATA[@]}" --out "$OUT/final/uss.pt" --steps "$FINAL_STEPS" \
+  --warmup "$FINAL_WARMUP" --seed 1 "${TRAIN_SHARED[@]}"
 stage export uss-export --checkpoint "$OUT/final/uss.pt" --out "$OUT/export/uss-tiny.onnx"
 
 echo "train_default: done in $(awk -F'\t' '{s += $2} END {printf "%d min %d s", s / 60, s % 60}' "$TIMINGS")" \

@@ -5,6 +5,7 @@ stage cut short resumes from its checkpoint."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 from pathlib import Path
@@ -55,3 +56,21 @@ def test_the_recipe_runs_every_stage_and_resumes(tmp_path):
     assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
     assert "train_default: final: uss-train --resume" in resumed.stdout
     assert load_training_checkpoint(out / "final" / "uss.pt").step == int(SMALL["FINAL_STEPS"])
+
+
+def test_turn_away_data_enters_both_training_stages(tmp_path):
+    """TURN_AWAY=P records a second, perturbed data set before the encoder and both training stages draw it."""
+    out = tmp_path / "recipe"
+    env = {**os.environ, **SMALL, "PORT": str(free_port()), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+           "TURN_AWAY": "0.2", "TURN_AWAY_STT": "0", "TURN_AWAY_DT": "1", "TURN_AWAY_AT": "0", "UNTIL": "final"}
+    done = subprocess.run(["bash", str(SCRIPT), str(out)], env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    names = [line.split("\t")[0] for line in (out / "timings.tsv").read_text().splitlines()]
+    assert names == ["data_stt", "data_dt", "turnaway_dt", "vision", "base", "base_export", "dagger", "final"]
+    index = json.loads((out / "turnaway" / "index_dt.json").read_text())
+    assert index["turn_away"] == 0.2 and [e["seed"] for e in index["episodes"]] == [800000]
+    base = load_training_checkpoint(out / "base" / "uss.pt")
+    assert base.meta["trained_on"]["folders"] == ["data", "turnaway"]
+    final = load_training_checkpoint(out / "final" / "uss.pt")
+    assert final.meta["trained_on"]["folders"] == ["data", "dagger", "turnaway"]
+    assert not (out / "export").exists(), "UNTIL=final stops before the export"
