@@ -53,6 +53,9 @@ def test_presence_loss_is_binary_cross_entropy_mean_over_views() -> None:
     want = (math.log(2.0) + math.log(1 + math.e**2) + math.log(1 + math.e)) / 3
     assert presence_loss(logits, visible).item() == pytest.approx(want, rel=1e-6)
     assert presence_loss(logits, visible.float()).item() == pytest.approx(want, rel=1e-6)
+    # pos_weight weighs only the visible views' terms (the first and the last)
+    weighted = (4 * math.log(2.0) + math.log(1 + math.e**2) + 4 * math.log(1 + math.e)) / 3
+    assert presence_loss(logits, visible, pos_weight=4.0).item() == pytest.approx(weighted, rel=1e-6)
 
 
 def _layer_norm(x: np.ndarray, eps: float = 1e-5) -> np.ndarray:

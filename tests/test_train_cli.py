@@ -124,9 +124,12 @@ def test_init_keeps_the_architecture_and_takes_a_new_lr(straight, sim_data, tmp_
     out = tmp_path / "d.pt"
     base = ["--data", str(sim_data), "--init", str(straight), "--steps", "2", "--no-progress", "--loss-steps", "2"]
     assert main([*base, "--out", str(out), "--lr", "1e-4", "--lambda-wm", "0", "--stop-after", "1",
-                 "--control-waypoint-weight", "3"]) == 0  # fmt: skip
+                 "--control-waypoint-weight", "3", "--lambda-pres", "0.5",
+                 "--presence-pos-weight", "4"]) == 0  # fmt: skip
     ckpt = load_training_checkpoint(out)
     assert ckpt.config.control_waypoint_weight == 3.0 and ckpt.meta["objective"]["control_waypoint_weight"] == 3.0
+    assert ckpt.config.lambda_pres == 0.5 and ckpt.meta["objective"]["lambda_pres"] == 0.5
+    assert ckpt.config.presence_pos_weight == 4.0 and ckpt.meta["objective"]["presence_pos_weight"] == 4.0
     assert ckpt.config.lr == 1e-4 and ckpt.config.memory_length == 2 and ckpt.meta["init"] == "a.pt"
     # a loss weight is not architecture: the stage trains without L_wm, the world model stays in the weights
     assert ckpt.config.lambda_wm == 0 and ckpt.meta["objective"]["lambda_wm"] == 0
@@ -145,6 +148,10 @@ def test_init_keeps_the_architecture_and_takes_a_new_lr(straight, sim_data, tmp_
     assert changed == {blocks[-1]}
     assert main([*base, "--out", str(tmp_path / "w.pt"), "--control-waypoint-weight", "0"]) == 2
     assert "--control-waypoint-weight: expected > 0, got 0.0" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "w.pt"), "--presence-pos-weight", "0"]) == 2
+    assert "--presence-pos-weight: expected > 0, got 0.0" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "w.pt"), "--lambda-pres", "-1"]) == 2
+    assert "--lambda-pres: expected >= 0, got -1.0" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "e.pt"), "--memory-length", "0"]) == 2
     assert "--init: --memory-length cannot change the architecture" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "e.pt"), "--data-weight", "1", "--data-weight", "1"]) == 2

@@ -54,10 +54,12 @@ def waypoint_loss(pred: torch.Tensor, target: torch.Tensor, control_weight: floa
     return per_sample.mean()
 
 
-def presence_loss(logits: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
-    """logits [b, v], visible [b, v] (bool or {0, 1}) -> scalar BCE-with-logits, mean over views and batch."""
+def presence_loss(logits: torch.Tensor, visible: torch.Tensor, pos_weight: float = 1.0) -> torch.Tensor:
+    """logits [b, v], visible [b, v] (bool or {0, 1}) -> scalar BCE-with-logits, mean over views and batch; a
+    visible view's term weighed pos_weight (1.0: the paper's plain BCE)."""
     _same_shape("presence", logits, visible)
-    return F.binary_cross_entropy_with_logits(logits, visible.to(logits.dtype))
+    weight = logits.new_tensor(pos_weight)
+    return F.binary_cross_entropy_with_logits(logits, visible.to(logits.dtype), pos_weight=weight)
 
 
 def world_model_loss(pred: torch.Tensor, target: torch.Tensor, beta: float) -> torch.Tensor:
@@ -128,14 +130,16 @@ def uss_loss(
     position_target: torch.Tensor | None = None,
     lambda_pos: float = 0.0,
     control_weight: float = 1.0,
+    presence_pos_weight: float = 1.0,
 ) -> LossTerms:
     """The total objective and its terms; pass wm_pred = wm_target = None when there is no world-model term,
     and token_logits = token_cover = None (the paper's objective) unless the auxiliary token loss is on;
     attention_weights [..., r, p] (with token_cover [..., p]) turns on the auxiliary attention term, and
     position [b, 2] with position_target [b, 2] (robot-frame metres) the position term, over the samples with a
-    visible target (`visible` [b, v]); control_weight weighs L_wp's first and last waypoint (`waypoint_loss`)."""
+    visible target (`visible` [b, v]); control_weight weighs L_wp's first and last waypoint (`waypoint_loss`),
+    presence_pos_weight L_pres's visible views (`presence_loss`)."""
     wp = waypoint_loss(waypoints, waypoints_target, control_weight)
-    pres = presence_loss(presence_logits, visible)
+    pres = presence_loss(presence_logits, visible, presence_pos_weight)
     if (wm_pred is None) != (wm_target is None):
         raise ValueError("wm_pred, wm_target: give both or neither")
     wm = world_model_loss(wm_pred, wm_target, beta) if wm_pred is not None else wp.new_zeros(())

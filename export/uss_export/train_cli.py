@@ -88,6 +88,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--command-dropout", type=float, default=0.0,
                    help="with a --command-input model: share of training frames whose previous command is zeroed "
                         "(history dropout against copying it; 0 = off; allowed with --init; the probe never drops)")
+    p.add_argument("--lambda-pres", type=float, default=None,
+                   help="weight of L_pres (default: the config's, the paper's 0.05)")
+    p.add_argument("--presence-pos-weight", type=float, default=None,
+                   help="BCE weight of L_pres's visible views (default 1.0, the paper's; docs/ARCHITECTURE.md, "
+                        "'The target in a side camera')")
     p.add_argument("--lambda-token", type=float, default=None,
                    help="weight of the auxiliary per-token target loss, not the paper's (default: the config's; "
                         "0 = the paper's objective exactly)")
@@ -166,6 +171,14 @@ def config_changes(args: argparse.Namespace) -> dict:
         changes["lambda_wm"] = args.lambda_wm
     if args.control_waypoint_weight is not None:
         changes["control_waypoint_weight"] = args.control_waypoint_weight
+    if args.lambda_pres is not None:
+        if not args.lambda_pres >= 0:
+            raise ValueError(f"--lambda-pres: expected >= 0, got {args.lambda_pres}")
+        changes["lambda_pres"] = args.lambda_pres
+    if args.presence_pos_weight is not None:
+        if not args.presence_pos_weight > 0:
+            raise ValueError(f"--presence-pos-weight: expected > 0, got {args.presence_pos_weight}")
+        changes["presence_pos_weight"] = args.presence_pos_weight
     if args.lambda_attn is not None:
         if not args.lambda_attn >= 0:
             raise ValueError(f"--lambda-attn: expected >= 0, got {args.lambda_attn}")
@@ -270,6 +283,7 @@ def run(args: argparse.Namespace) -> Path:
     splits = _parse_list(args.splits, None, "--splits") if args.splits else None
     if args.control_waypoint_weight is not None and not args.control_waypoint_weight > 0:
         raise ValueError(f"--control-waypoint-weight: expected > 0, got {args.control_waypoint_weight}")
+    config_changes(args)  # checks the flags' values whichever way the run starts (--init does not apply them all)
     if args.resume and args.init:
         raise ValueError("--resume and --init: give one (resume continues --out; init starts a new run)")
     if args.resume and not args.out.is_file():
@@ -299,7 +313,8 @@ def run(args: argparse.Namespace) -> Path:
         if given:
             raise ValueError(f"--init: {', '.join(given)} cannot change the architecture of {args.init}")
         optimisation = (("lr", args.lr), ("backbone_lr_mult", args.backbone_lr_mult), ("lambda_attn", args.lambda_attn),
-                        ("lambda_wm", args.lambda_wm), ("control_waypoint_weight", args.control_waypoint_weight))
+                        ("lambda_wm", args.lambda_wm), ("control_waypoint_weight", args.control_waypoint_weight),
+                        ("lambda_pres", args.lambda_pres), ("presence_pos_weight", args.presence_pos_weight))
         cfg = init.config.replace(**{k: v for k, v in optimisation if v is not None})
         # Which encoder blocks train is a freezing choice, not architecture: the weights keep their shapes, so a
         # later stage may unfreeze blocks of the initial model's encoder (the paper fine-tunes its backbone).
@@ -358,7 +373,8 @@ def run(args: argparse.Namespace) -> Path:
                       "ema_momentum": cfg.ema_momentum, "world_model": cfg.use_world_model,
                       "memory_length": cfg.memory_length, "lambda_token": cfg.lambda_token,
                       "lambda_attn": cfg.lambda_attn, "lambda_pos": cfg.lambda_pos,
-                      "control_waypoint_weight": cfg.control_waypoint_weight},  # fmt: skip
+                      "control_waypoint_weight": cfg.control_waypoint_weight,
+                      "presence_pos_weight": cfg.presence_pos_weight},  # fmt: skip
         "optimiser": {"lr": cfg.lr, "backbone_lr_mult": cfg.backbone_lr_mult, "weight_decay": cfg.weight_decay,
                       "grad_clip": cfg.grad_clip, "schedule": "cosine", "trainable_vision_blocks":
                       cfg.vision.trainable_blocks, "parameters": counts},  # fmt: skip

@@ -396,6 +396,7 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
         batch.target_position[:, k:].flatten(0, 1) if positions else None,
         cfg.lambda_pos,
         cfg.control_waypoint_weight,
+        cfg.presence_pos_weight,
     )
 
 
