@@ -32,7 +32,8 @@ FINAL_STEPS=${FINAL_STEPS:-500}
 FINAL_WARMUP=${FINAL_WARMUP:-20}
 # TURN_AWAY=P (> 0) adds a second data set from the start: episodes whose executed yaw is pushed off the
 # teacher's at chance P per step (uss-sim-data --turn-away), so the target passes into a side camera and the
-# teacher's label turns back to it ("The target in a side camera" in docs/ARCHITECTURE.md). Both training stages
+# teacher's label turns back to it (docs/ARCHITECTURE.md, "The target in a side camera, from the start of
+# training"). Both training stages
 # draw it at TURN_AWAY_WEIGHT against the teacher's data at 2 (and the DAgger rollouts at 1).
 TURN_AWAY=${TURN_AWAY:-0}
 TURN_AWAY_STT=${TURN_AWAY_STT:-15}

@@ -143,7 +143,8 @@ class USSConfig:
     lambda_pres: float = 0.05
     # Not in the paper: BCE weight of L_pres's positive labels (a view that shows the target). The teacher keeps
     # the target in the front camera, so a side camera is positive on a few per cent of frames and its presence
-    # learns "never" (docs/ARCHITECTURE.md, "The target in a side camera"); 1.0 is the paper's plain BCE.
+    # learns "never" (docs/ARCHITECTURE.md, "The target in a side camera, from the start of training").
+    # 1.0 is the paper's plain BCE.
     presence_pos_weight: float = 1.0
     lambda_wm: float = 0.2
     # Not in the paper: weight of the auxiliary per-token target loss used to train from scratch at small

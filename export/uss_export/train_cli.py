@@ -92,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight of L_pres (default: the config's, the paper's 0.05)")
     p.add_argument("--presence-pos-weight", type=float, default=None,
                    help="BCE weight of L_pres's visible views (default 1.0, the paper's; docs/ARCHITECTURE.md, "
-                        "'The target in a side camera')")
+                        "'The target in a side camera, from the start of training')")
     p.add_argument("--lambda-token", type=float, default=None,
                    help="weight of the auxiliary per-token target loss, not the paper's (default: the config's; "
                         "0 = the paper's objective exactly)")
