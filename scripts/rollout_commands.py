@@ -6,7 +6,9 @@ uss-dagger records, at every state the served model reached, the command it drov
 teacher would have given there (`teacher_commands`), both robot frame (vx, vy m/s, yaw rate rad/s). Per folder
 this prints the episodes' outcomes and median length, per axis the correlation, the means and the mean
 magnitudes of the two, and then the yaw rate split by where the target is: in the front camera, only in a side
-camera, or in none. docs/ARCHITECTURE.md, "History dropout", quotes it.
+camera, or in none, with the share of frames where the model turns the teacher's way (the two yaw rates' signs
+agree; a rate of exactly 0 agrees with none). docs/ARCHITECTURE.md quotes it in "History dropout" and "The
+target in a side camera, from the start of training".
 """
 
 from __future__ import annotations
@@ -48,6 +50,11 @@ def correlation(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(a, b)[0, 1])
 
 
+def same_sign(a: np.ndarray, b: np.ndarray) -> float:
+    """Share of the pairs whose signs agree (0 has the sign of neither side)."""
+    return float(np.mean(np.sign(a) * np.sign(b) > 0))
+
+
 def report(folder: Path) -> list[str]:
     driven, teacher, seen, lengths, outcomes = load(folder)
     lines = [f"{folder}: {len(lengths)} episodes, median {int(np.median(lengths))} steps, "
@@ -57,12 +64,13 @@ def report(folder: Path) -> list[str]:
         lines.append(f"  {axis:<9} {correlation(driven[:, i], teacher[:, i]):5.2f}   "
                      f"{driven[:, i].mean():6.2f} / {teacher[:, i].mean():5.2f}          "
                      f"{np.abs(driven[:, i]).mean():5.2f} / {np.abs(teacher[:, i]).mean():5.2f}")  # fmt: skip
-    lines.append("  yaw rate by where the target is: frames, corr, mean |.| (model / teacher)")
+    lines.append("  yaw rate by where the target is: frames, corr, mean |.| (model / teacher), same sign")
     for k, name in enumerate(SEEN):
         rows = seen == k
         if rows.any():
             lines.append(f"    {name:<10} {int(rows.sum()):6d}  {correlation(driven[rows, 2], teacher[rows, 2]):5.2f}  "
-                         f"{np.abs(driven[rows, 2]).mean():5.2f} / {np.abs(teacher[rows, 2]).mean():5.2f}")  # fmt: skip
+                         f"{np.abs(driven[rows, 2]).mean():5.2f} / {np.abs(teacher[rows, 2]).mean():5.2f}  "
+                         f"{same_sign(driven[rows, 2], teacher[rows, 2]):5.2f}")  # fmt: skip
     return lines
 
 

@@ -101,7 +101,7 @@ for split in stt dt at; do
   fi
 done
 
-if [[ $TURN_AWAY != 0 ]]; then
+if awk -v p="$TURN_AWAY" 'BEGIN { exit !(p > 0) }'; then  # a number: 0 and 0.0 are both off
   for split in stt dt at; do
     count_var=TURN_AWAY_${split^^}
     if (( ${!count_var} > 0 )); then

@@ -33,10 +33,12 @@ def test_axes_and_visibility_split(tmp_path):
     assert "3 episodes, median 30 steps, outcomes {'lost': 2, 'success': 1}" in lines[0]
     rows = {line.split()[0]: line.split() for line in lines[2:4]}
     assert float(rows["vx"][1]) == 1.0 and float(rows["vy"][1]) == 1.0
-    by_view = {" ".join(line.split()[:-5]): line.split()[-5:] for line in lines[6:]}  # frames corr model / teacher
-    assert by_view["front"][0] == "30" and float(by_view["front"][1]) == 1.0
+    # frames, corr, model / teacher, same sign
+    by_view = {" ".join(line.split()[:-6]): line.split()[-6:] for line in lines[6:]}
+    assert by_view["front"][0] == "30" and float(by_view["front"][1]) == 1.0 and float(by_view["front"][5]) == 1.0
     assert by_view["side only"][0] == "30" and by_view["side only"][1] == "nan"  # a constant zero yaw rate
     assert float(by_view["side only"][2]) == 0.0 < float(by_view["side only"][4])
+    assert float(by_view["side only"][5]) == 0.0  # not turning agrees with neither way
     assert by_view["none"][0] == "30"
 
 
