@@ -170,6 +170,8 @@ def config_changes(args: argparse.Namespace) -> dict:
             raise ValueError(f"--lambda-wm: expected >= 0, got {args.lambda_wm}")
         changes["lambda_wm"] = args.lambda_wm
     if args.control_waypoint_weight is not None:
+        if not args.control_waypoint_weight > 0:
+            raise ValueError(f"--control-waypoint-weight: expected > 0, got {args.control_waypoint_weight}")
         changes["control_waypoint_weight"] = args.control_waypoint_weight
     if args.lambda_pres is not None:
         if not args.lambda_pres >= 0:
@@ -281,8 +283,6 @@ def run(args: argparse.Namespace) -> Path:
     device = training_device(args.device)
     prompts = _parse_list(args.prompts, PROMPT_TYPES, "--prompts")
     splits = _parse_list(args.splits, None, "--splits") if args.splits else None
-    if args.control_waypoint_weight is not None and not args.control_waypoint_weight > 0:
-        raise ValueError(f"--control-waypoint-weight: expected > 0, got {args.control_waypoint_weight}")
     config_changes(args)  # checks the flags' values whichever way the run starts (--init does not apply them all)
     if args.resume and args.init:
         raise ValueError("--resume and --init: give one (resume continues --out; init starts a new run)")
