@@ -41,6 +41,11 @@ TURN_AWAY_DT=${TURN_AWAY_DT:-40}
 TURN_AWAY_AT=${TURN_AWAY_AT:-15}
 TURN_AWAY_SEED=${TURN_AWAY_SEED:-800000}  # off the training, DAgger and held-out seeds
 TURN_AWAY_WEIGHT=${TURN_AWAY_WEIGHT:-1}
+# LAMBDA_PRES=W and PRESENCE_POS_WEIGHT=P (uss-train --lambda-pres, --presence-pos-weight) weight L_pres in both
+# training stages; unset, the paper's 0.05 and 1 (session 10's fine-tuning at 1 and 4: docs/ARCHITECTURE.md, "The
+# target in a side camera, from the start of training").
+LAMBDA_PRES=${LAMBDA_PRES:-}
+PRESENCE_POS_WEIGHT=${PRESENCE_POS_WEIGHT:-}
 PORT=${PORT:-8765}
 THREADS=${THREADS:-2}
 PROGRESS=${PROGRESS:-}  # set to --no-progress for logs without bars
@@ -134,6 +139,8 @@ BASE_START=(--config tiny --memory-length 4 --lr 1e-3 --backbone-lr-mult 1.0 --t
 COMMAND_DROPOUT=${COMMAND_DROPOUT:-0}
 [[ ${COMMAND_INPUT:-0} == 1 ]] && BASE_START+=(--command-input)
 TRAIN_SHARED+=(--command-dropout "$COMMAND_DROPOUT")
+[[ -n $LAMBDA_PRES ]] && TRAIN_SHARED+=(--lambda-pres "$LAMBDA_PRES")
+[[ -n $PRESENCE_POS_WEIGHT ]] && TRAIN_SHARED+=(--presence-pos-weight "$PRESENCE_POS_WEIGHT")
 [[ -f $OUT/base/uss.pt && ! -f $OUT/.done_base ]] && BASE_START=(--resume)
 stage base uss-train "${BASE_START[@]}" "${BASE_DATA[@]}" --out "$OUT/base/uss.pt" --steps "$BASE_STEPS" \
   --warmup "$BASE_WARMUP" --seed 0 "${TRAIN_SHARED[@]}"

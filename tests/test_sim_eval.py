@@ -54,6 +54,17 @@ def test_bad_arguments_are_refused(capsys):
         main(["--policy", "csrt", "--prompt", "text"])
     with pytest.raises(SystemExit):
         main(["--policy", "still", "--video", "out.avi"])
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(["--policy", "still", "--teacher-sees", "front"])
+    assert "are for --policy teacher" in capsys.readouterr().err
+
+
+def test_a_degraded_teacher_is_labelled_as_such_in_its_report(tmp_path):
+    rc = main(["--policy", "teacher", "--teacher-sees", "cameras", "--teacher-aim-scale", "0.33", "--split", "dt",
+               "--episodes", "1", "--max-steps", "10", "--table", str(tmp_path / "t"), "--no-progress"])  # fmt: skip
+    assert rc == 0
+    assert json.loads((tmp_path / "t.json").read_text())["policy"] == "teacher (sees cameras, aim x0.33)"
 
 
 def test_closed_loop_through_a_real_server(tmp_path, capsys):

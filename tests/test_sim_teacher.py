@@ -9,7 +9,7 @@ from uss_sim import SimRobot, aggregate
 from uss_sim.dataset import load_episode, record_episode, write_episode
 from uss_sim.evaluate import run_episode
 from uss_sim.geometry import world_to_robot_xy
-from uss_sim.policies import TeacherPolicy
+from uss_sim.policies import TeacherPolicy, scale_aim
 from uss_sim.teacher import Teacher, face_target
 
 # Development seeds and held-out ones; 1000001 and 1000004 once got the robot pinned to a wall (the path was
@@ -102,3 +102,49 @@ def test_turn_away_holds_the_yaw_rate_and_puts_the_target_in_a_side_camera():
     side = [int((~ep["visibility"][:, 0] & ep["visibility"].any(1)).sum()) for ep in (plain, turned)]
     assert side[1] > side[0], side
     assert json.loads(str(turned["meta"]))["turn_away"] == 0.05
+
+
+def test_scale_aim_turns_only_the_last_waypoint_and_keeps_its_distance():
+    wp = np.array([[0.4, 0.1], [0.0, 2.0]])  # last waypoint straight to the left: bearing pi/2
+    got = scale_aim(wp, 0.5)
+    np.testing.assert_array_equal(got[0], wp[0])
+    np.testing.assert_allclose(got[1], [2.0 * np.cos(np.pi / 4), 2.0 * np.sin(np.pi / 4)], atol=1e-12)
+    with pytest.raises(ValueError, match="aim scale: expected a finite number >= 0"):
+        TeacherPolicy(aim_scale=-1.0)
+    with pytest.raises(ValueError, match="teacher sees: expected one of everything, cameras, front"):
+        TeacherPolicy(sees="left")
+
+
+def test_a_teacher_limited_to_its_cameras_repeats_its_last_command_while_they_miss_the_target():
+    """sees='front' acts only on what the front camera shows (aim scaled), else repeats its last command;
+    sees='cameras' acts wherever some camera shows the target. The robot is turned away from the target for
+    1.5 s, as uss-sim-data --turn-away does, so the target passes into a side camera and out of the front one."""
+    robot = SimRobot(views=3, image_size=32, max_steps=60, render_frames=False)
+    privileged, cameras = TeacherPolicy(), TeacherPolicy(sees="cameras")
+    front = TeacherPolicy(sees="front", aim_scale=0.5)
+    assert front.name == "teacher (sees front, aim x0.5)" and privileged.name == "teacher"
+    unseen = side_only = 0
+    try:
+        robot.reset(3, "dt")
+        for policy in (privileged, front, cameras):
+            policy.start(robot, "box")
+        last, step = None, 0
+        while not robot.done:
+            full = privileged.act(robot)
+            seen = full.presence.astype(bool)
+            got, cams = front.act(robot), cameras.act(robot)
+            if seen[0]:
+                assert got.yaw_rate == pytest.approx(0.5 * full.yaw_rate, abs=1e-9)
+                assert (got.vx, got.vy) == pytest.approx((full.vx, full.vy), abs=1e-9)
+                last = got.command
+            else:
+                unseen += 1
+                assert got.command == last and got.waypoints is None
+            if seen.any():
+                assert cams.command == pytest.approx(full.command, abs=1e-9)
+            side_only += bool(seen[1:].any() and not seen[0])
+            robot.apply(full.vx, full.vy, 0.8 if 10 <= step < 25 else full.yaw_rate)
+            step += 1
+    finally:
+        robot.close()
+    assert unseen >= 3 and side_only >= 1, (unseen, side_only)

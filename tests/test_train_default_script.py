@@ -58,11 +58,13 @@ def test_the_recipe_runs_every_stage_and_resumes(tmp_path):
     assert load_training_checkpoint(out / "final" / "uss.pt").step == int(SMALL["FINAL_STEPS"])
 
 
-def test_turn_away_data_enters_both_training_stages(tmp_path):
-    """TURN_AWAY=P records a second, perturbed data set before the encoder and both training stages draw it."""
+def test_turn_away_data_and_presence_weights_enter_both_training_stages(tmp_path):
+    """TURN_AWAY=P records a second, perturbed data set before the encoder and both training stages draw it;
+    LAMBDA_PRES and PRESENCE_POS_WEIGHT reach both stages' objective."""
     out = tmp_path / "recipe"
     env = {**os.environ, **SMALL, "PORT": str(free_port()), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-           "TURN_AWAY": "0.2", "TURN_AWAY_STT": "0", "TURN_AWAY_DT": "1", "TURN_AWAY_AT": "0", "UNTIL": "final"}
+           "TURN_AWAY": "0.2", "TURN_AWAY_STT": "0", "TURN_AWAY_DT": "1", "TURN_AWAY_AT": "0", "UNTIL": "final",
+           "LAMBDA_PRES": "1.5", "PRESENCE_POS_WEIGHT": "4"}
     done = subprocess.run(["bash", str(SCRIPT), str(out)], env=env, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     names = [line.split("\t")[0] for line in (out / "timings.tsv").read_text().splitlines()]
@@ -73,4 +75,6 @@ def test_turn_away_data_enters_both_training_stages(tmp_path):
     assert base.meta["trained_on"]["folders"] == ["data", "turnaway"]
     final = load_training_checkpoint(out / "final" / "uss.pt")
     assert final.meta["trained_on"]["folders"] == ["data", "dagger", "turnaway"]
+    for stage in (base, final):
+        assert (stage.config.lambda_pres, stage.config.presence_pos_weight) == (1.5, 4.0)
     assert not (out / "export").exists(), "UNTIL=final stops before the export"

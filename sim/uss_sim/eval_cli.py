@@ -15,7 +15,7 @@ from .agreement import CommandAgreement
 from .episodes import MAX_STEPS, SPLITS
 from .evaluate import EvalReport, run_split
 from .metrics import aggregate
-from .policies import POLICIES, make_policy
+from .policies import POLICIES, TEACHER_SEES, TeacherPolicy, make_policy
 from .sim_robot import SimRobot
 
 PROMPTS = P.PROMPT_TYPES
@@ -51,6 +51,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--token", default=None, help="bearer token of the server, if it needs one")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for a server reply")
+    p.add_argument("--teacher-sees", choices=TEACHER_SEES, default="everything",
+                   help="with --policy teacher, what it knows of the target: everything (privileged), only what "
+                        "some camera shows, or only what the front camera shows; unseen, it repeats its last "
+                        "command (the server's fallback). Measures what a model's perception costs")  # fmt: skip
+    p.add_argument("--teacher-aim-scale", type=float, default=1.0,
+                   help="with --policy teacher, multiply the bearing of its last waypoint (the yaw rate's source) "
+                        "by this (e.g. 0.33: a model that turns a third as much)")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--compare-teacher", action="store_true",
                    help="at every step also plan with the teacher and report how the policy's commands differ "
@@ -74,16 +81,20 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--video must end in .mp4 or .gif, got {args.video!r}")
     if policy_name == "csrt" and args.prompt == "text":
         parser.error("--policy csrt needs a spatial prompt (box, point or mask): CSRT starts from a box")
+    degraded = args.teacher_sees != "everything" or args.teacher_aim_scale != 1.0
+    if degraded and policy_name != "teacher":
+        parser.error("--teacher-sees and --teacher-aim-scale are for --policy teacher")
     if args.split == "at" and args.prompt != "text":
         print(
             "uss-eval: note: AT is meant for text prompts (a spatial prompt already grounds the twin)", file=sys.stderr
         )
     try:
-        policy = (
-            make_policy(policy_name, url=args.server, timeout=args.timeout, token=args.token)
-            if policy_name == "server"
-            else make_policy(policy_name)
-        )
+        if policy_name == "server":
+            policy = make_policy(policy_name, url=args.server, timeout=args.timeout, token=args.token)
+        elif policy_name == "teacher":
+            policy = TeacherPolicy(sees=args.teacher_sees, aim_scale=args.teacher_aim_scale)
+        else:
+            policy = make_policy(policy_name)
     except ValueError as exc:
         parser.error(str(exc))
     size = args.image_size
@@ -110,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         robot.close()
     metrics = aggregate(results)
-    report = EvalReport(results, metrics, policy_name, args.split, args.prompt, args.views, agreement)
+    report = EvalReport(results, metrics, policy.name, args.split, args.prompt, args.views, agreement)
     print(report.table())
     md, js = report.write(args.table or f"eval_{policy_name}_{args.split}_{args.prompt}")
     print(

@@ -47,21 +47,60 @@ class Policy(Protocol):
     def close(self) -> None: ...
 
 
+# What the teacher may know of the target: everything (privileged, the default), only what some camera of the
+# rig shows, or only what the front camera shows.
+TEACHER_SEES = ("everything", "cameras", "front")
+
+
+def scale_aim(waypoints: np.ndarray, scale: float) -> np.ndarray:
+    """`waypoints` [m, 2] with the last one's bearing multiplied by `scale`, at its own distance (robot frame)."""
+    out = np.array(waypoints, dtype=np.float64)
+    bearing = math.atan2(float(out[-1, 1]), float(out[-1, 0])) * scale
+    reach = float(np.linalg.norm(out[-1]))
+    out[-1] = (reach * math.cos(bearing), reach * math.sin(bearing))
+    return out
+
+
 class TeacherPolicy:
-    """The paper's teacher tracker executed through the same waypoint-to-velocity rule as the server."""
+    """The paper's teacher tracker executed through the same waypoint-to-velocity rule as the server.
+
+    Two degradations turn it into a measure of what a model's perception costs (docs/ARCHITECTURE.md, "What
+    perception costs"): `sees` limits what it knows of the target to what the cameras show (when they do not
+    show it, it repeats its last command, as the server's fallback follows the previous plan), and
+    `aim_scale` shrinks the bearing of its last waypoint, the one the yaw rate comes from.
+    """
 
     name = "teacher"
 
-    def __init__(self, teacher: Teacher | None = None):
+    def __init__(self, teacher: Teacher | None = None, sees: str = "everything", aim_scale: float = 1.0):
+        if sees not in TEACHER_SEES:
+            raise ValueError(f"teacher sees: expected one of {', '.join(TEACHER_SEES)}, got {sees!r}")
+        if not (math.isfinite(aim_scale) and aim_scale >= 0):
+            raise ValueError(f"teacher aim scale: expected a finite number >= 0, got {aim_scale!r}")
         self.teacher = teacher or Teacher()
+        self.sees, self.aim_scale = sees, aim_scale
+        self.last: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        if sees != "everything" or aim_scale != 1.0:
+            self.name = f"teacher (sees {sees}, aim x{aim_scale:g})"
 
     def start(self, robot: SimRobot, prompt: str) -> None:
-        pass
+        self.last = (0.0, 0.0, 0.0)
 
     def act(self, robot: SimRobot) -> Action:
         plan = self.teacher.plan(robot.world)
-        vx, vy, wz = waypoints_to_velocity(plan.waypoints, self.teacher.waypoint_dt)
-        return Action(vx, vy, wz, plan.waypoints, plan.visibility.astype(np.float32))
+        presence = plan.visibility.astype(np.float32)
+        if not self._sees_target(plan.visibility):
+            return Action(*self.last, presence=presence)
+        waypoints = plan.waypoints if self.aim_scale == 1.0 else scale_aim(plan.waypoints, self.aim_scale)
+        self.last = waypoints_to_velocity(waypoints, self.teacher.waypoint_dt)
+        return Action(*self.last, np.asarray(waypoints, np.float32), presence)
+
+    def _sees_target(self, visibility: np.ndarray) -> bool:
+        if self.sees == "cameras":
+            return bool(visibility.any())
+        if self.sees == "front":
+            return bool(visibility[0])
+        return True
 
     def close(self) -> None:
         pass
