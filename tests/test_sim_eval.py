@@ -62,9 +62,12 @@ def test_bad_arguments_are_refused(capsys):
 
 def test_a_degraded_teacher_is_labelled_as_such_in_its_report(tmp_path):
     rc = main(["--policy", "teacher", "--teacher-sees", "cameras", "--teacher-aim-scale", "0.33", "--split", "dt",
-               "--episodes", "1", "--max-steps", "10", "--table", str(tmp_path / "t"), "--no-progress"])  # fmt: skip
+               "--episodes", "1", "--max-steps", "10", "--table", str(tmp_path / "t_0.33"),
+               "--no-progress"])  # fmt: skip
     assert rc == 0
-    assert json.loads((tmp_path / "t.json").read_text())["policy"] == "teacher (sees cameras, aim x0.33)"
+    report = tmp_path / "t_0.33.json"  # the dot in the name stays: no suffix is cut off
+    assert json.loads(report.read_text())["policy"] == "teacher (sees cameras, aim x0.33)"
+    assert (tmp_path / "t_0.33.md").is_file()
 
 
 def test_closed_loop_through_a_real_server(tmp_path, capsys):

@@ -109,8 +109,11 @@ def test_scale_aim_turns_only_the_last_waypoint_and_keeps_its_distance():
     got = scale_aim(wp, 0.5)
     np.testing.assert_array_equal(got[0], wp[0])
     np.testing.assert_allclose(got[1], [2.0 * np.cos(np.pi / 4), 2.0 * np.sin(np.pi / 4)], atol=1e-12)
+    np.testing.assert_allclose(scale_aim(wp, 1.0, -np.pi / 2)[1], [2.0, 0.0], atol=1e-12)  # offset: radians added
     with pytest.raises(ValueError, match="aim scale: expected a finite number >= 0"):
         TeacherPolicy(aim_scale=-1.0)
+    with pytest.raises(ValueError, match="aim noise: expected a finite number >= 0"):
+        TeacherPolicy(aim_noise=float("nan"))
     with pytest.raises(ValueError, match="teacher sees: expected one of everything, cameras, front"):
         TeacherPolicy(sees="left")
 
@@ -148,3 +151,27 @@ def test_a_teacher_limited_to_its_cameras_repeats_its_last_command_while_they_mi
     finally:
         robot.close()
     assert unseen >= 3 and side_only >= 1, (unseen, side_only)
+
+
+def test_aim_noise_is_drawn_from_the_episode_seed():
+    """The same episode gets the same noise (a rerun reproduces a report); the noise moves the yaw rate only."""
+    robot = SimRobot(views=3, image_size=32, max_steps=20, render_frames=False)
+
+    def yaw_offsets(policy: TeacherPolicy) -> list[float]:
+        robot.reset(5, "dt")
+        policy.start(robot, "box")
+        offsets = []
+        while not robot.done:
+            full, got = TeacherPolicy().act(robot), policy.act(robot)
+            assert (got.vx, got.vy) == pytest.approx((full.vx, full.vy), abs=1e-9)
+            offsets.append(got.yaw_rate - full.yaw_rate)
+            robot.apply(*full.command)
+        return offsets
+
+    try:
+        noisy = TeacherPolicy(aim_noise=0.3)
+        first, again = yaw_offsets(noisy), yaw_offsets(noisy)
+    finally:
+        robot.close()
+    assert first == again and noisy.name == "teacher (sees everything, aim x1 + 0.3 rad noise)"
+    assert np.std(first) > 0.1  # 0.3 rad of bearing is 0.6 rad/s of yaw rate at the 0.5 s horizon

@@ -58,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--teacher-aim-scale", type=float, default=1.0,
                    help="with --policy teacher, multiply the bearing of its last waypoint (the yaw rate's source) "
                         "by this (e.g. 0.33: a model that turns a third as much)")  # fmt: skip
+    p.add_argument("--teacher-aim-noise", type=float, default=0.0,
+                   help="with --policy teacher, add Gaussian noise of this standard deviation (radians) to that "
+                        "bearing, drawn each step")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--compare-teacher", action="store_true",
                    help="at every step also plan with the teacher and report how the policy's commands differ "
@@ -81,9 +84,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--video must end in .mp4 or .gif, got {args.video!r}")
     if policy_name == "csrt" and args.prompt == "text":
         parser.error("--policy csrt needs a spatial prompt (box, point or mask): CSRT starts from a box")
-    degraded = args.teacher_sees != "everything" or args.teacher_aim_scale != 1.0
+    degraded = args.teacher_sees != "everything" or args.teacher_aim_scale != 1.0 or args.teacher_aim_noise != 0.0
     if degraded and policy_name != "teacher":
-        parser.error("--teacher-sees and --teacher-aim-scale are for --policy teacher")
+        parser.error("--teacher-sees, --teacher-aim-scale and --teacher-aim-noise are for --policy teacher")
     if args.split == "at" and args.prompt != "text":
         print(
             "uss-eval: note: AT is meant for text prompts (a spatial prompt already grounds the twin)", file=sys.stderr
@@ -92,7 +95,9 @@ def main(argv: list[str] | None = None) -> int:
         if policy_name == "server":
             policy = make_policy(policy_name, url=args.server, timeout=args.timeout, token=args.token)
         elif policy_name == "teacher":
-            policy = TeacherPolicy(sees=args.teacher_sees, aim_scale=args.teacher_aim_scale)
+            policy = TeacherPolicy(
+                sees=args.teacher_sees, aim_scale=args.teacher_aim_scale, aim_noise=args.teacher_aim_noise
+            )
         else:
             policy = make_policy(policy_name)
     except ValueError as exc:

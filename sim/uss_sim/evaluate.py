@@ -73,6 +73,15 @@ def run_split(
     return results
 
 
+def report_paths(name: str | Path) -> tuple[Path, Path]:
+    """NAME.md and NAME.json. NAME may end in .md or .json; any other dot stays part of the name
+    (dt_aim_0.33 -> dt_aim_0.33.md, where Path.with_suffix would give dt_aim_0.md)."""
+    path = Path(name)
+    if path.suffix in (".md", ".json"):
+        path = path.with_suffix("")
+    return path.with_name(path.name + ".md"), path.with_name(path.name + ".json")
+
+
 @dataclass
 class EvalReport:
     """One uss-eval run's results and what it ran: rendered as a markdown table and written as NAME.md/.json."""
@@ -110,11 +119,9 @@ class EvalReport:
 
     def write(self, path: str | Path) -> tuple[Path, Path]:
         """Write NAME.md (the table) and NAME.json (the same numbers, machine-readable)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        md = path.with_suffix(".md")
+        md, js = report_paths(path)
+        md.parent.mkdir(parents=True, exist_ok=True)
         md.write_text(self.table())
-        js = path.with_suffix(".json")
         report = {
             "policy": self.policy,
             "split": self.split,

@@ -52,10 +52,11 @@ class Policy(Protocol):
 TEACHER_SEES = ("everything", "cameras", "front")
 
 
-def scale_aim(waypoints: np.ndarray, scale: float) -> np.ndarray:
-    """`waypoints` [m, 2] with the last one's bearing multiplied by `scale`, at its own distance (robot frame)."""
+def scale_aim(waypoints: np.ndarray, scale: float, offset: float = 0.0) -> np.ndarray:
+    """`waypoints` [m, 2] with the last one's bearing multiplied by `scale` and `offset` radians added, at its own
+    distance (robot frame)."""
     out = np.array(waypoints, dtype=np.float64)
-    bearing = math.atan2(float(out[-1, 1]), float(out[-1, 0])) * scale
+    bearing = math.atan2(float(out[-1, 1]), float(out[-1, 0])) * scale + offset
     reach = float(np.linalg.norm(out[-1]))
     out[-1] = (reach * math.cos(bearing), reach * math.sin(bearing))
     return out
@@ -64,34 +65,44 @@ def scale_aim(waypoints: np.ndarray, scale: float) -> np.ndarray:
 class TeacherPolicy:
     """The paper's teacher tracker executed through the same waypoint-to-velocity rule as the server.
 
-    Two degradations turn it into a measure of what a model's perception costs (docs/ARCHITECTURE.md, "What
+    Degradations turn it into a measure of what a model's perception costs (docs/ARCHITECTURE.md, "What
     perception costs"): `sees` limits what it knows of the target to what the cameras show (when they do not
-    show it, it repeats its last command, as the server's fallback follows the previous plan), and
-    `aim_scale` shrinks the bearing of its last waypoint, the one the yaw rate comes from.
+    show it, it repeats its last command, as the server's fallback follows the previous plan); `aim_scale`
+    shrinks the bearing of its last waypoint, the one the yaw rate comes from, and `aim_noise` adds Gaussian
+    noise of that standard deviation (radians) to it, drawn anew each step from the episode's seed.
     """
 
     name = "teacher"
 
-    def __init__(self, teacher: Teacher | None = None, sees: str = "everything", aim_scale: float = 1.0):
+    def __init__(
+        self, teacher: Teacher | None = None, sees: str = "everything", aim_scale: float = 1.0, aim_noise: float = 0.0
+    ):
         if sees not in TEACHER_SEES:
             raise ValueError(f"teacher sees: expected one of {', '.join(TEACHER_SEES)}, got {sees!r}")
-        if not (math.isfinite(aim_scale) and aim_scale >= 0):
-            raise ValueError(f"teacher aim scale: expected a finite number >= 0, got {aim_scale!r}")
+        for what, value in (("aim scale", aim_scale), ("aim noise", aim_noise)):
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"teacher {what}: expected a finite number >= 0, got {value!r}")
         self.teacher = teacher or Teacher()
-        self.sees, self.aim_scale = sees, aim_scale
+        self.sees, self.aim_scale, self.aim_noise = sees, aim_scale, aim_noise
         self.last: tuple[float, float, float] = (0.0, 0.0, 0.0)
-        if sees != "everything" or aim_scale != 1.0:
-            self.name = f"teacher (sees {sees}, aim x{aim_scale:g})"
+        self.rng = np.random.default_rng(0)
+        if sees != "everything" or aim_scale != 1.0 or aim_noise != 0.0:
+            noise = f" + {aim_noise:g} rad noise" if aim_noise else ""
+            self.name = f"teacher (sees {sees}, aim x{aim_scale:g}{noise})"
 
     def start(self, robot: SimRobot, prompt: str) -> None:
         self.last = (0.0, 0.0, 0.0)
+        self.rng = np.random.default_rng([robot.spec.seed, 0x7EAC])  # the same noise for the same episode
 
     def act(self, robot: SimRobot) -> Action:
         plan = self.teacher.plan(robot.world)
         presence = plan.visibility.astype(np.float32)
         if not self._sees_target(plan.visibility):
             return Action(*self.last, presence=presence)
-        waypoints = plan.waypoints if self.aim_scale == 1.0 else scale_aim(plan.waypoints, self.aim_scale)
+        waypoints = plan.waypoints
+        if self.aim_scale != 1.0 or self.aim_noise > 0:
+            offset = float(self.rng.normal(0.0, self.aim_noise)) if self.aim_noise > 0 else 0.0
+            waypoints = scale_aim(waypoints, self.aim_scale, offset)
         self.last = waypoints_to_velocity(waypoints, self.teacher.waypoint_dt)
         return Action(*self.last, np.asarray(waypoints, np.float32), presence)
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .episodes import SPLITS
+from .evaluate import report_paths
 from .metrics import EpisodeResult, SplitMetrics, aggregate
 
 
@@ -167,15 +168,15 @@ def main(argv: list[str] | None = None) -> int:
     text = table(cells)
     print(text, end="")
     if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.with_suffix(".md").write_text(text)
+        md, js = report_paths(args.out)
+        md.parent.mkdir(parents=True, exist_ok=True)
+        md.write_text(text)
         rows = [{"label": c.label, "split": c.split, "prompt": c.prompt, "episodes": c.metrics.episodes,
                  "seeds": list(c.seeds), "reports": c.files, "SR": round(c.metrics.sr / 100, 3),
                  "SR_ci95": [round(v / 100, 3) for v in c.metrics.sr_ci95], "TR": round(c.metrics.tr / 100, 3),
                  "CR": round(c.metrics.cr / 100, 3), "outcomes": {k: v for k, v in c.metrics.outcomes.items() if v}}
                 for c in cells]  # fmt: skip
-        out.with_suffix(".json").write_text(json.dumps(rows, indent=1))
+        js.write_text(json.dumps(rows, indent=1))
     return 0
 
 
