@@ -125,24 +125,28 @@ def test_a_teacher_limited_to_its_cameras_repeats_its_last_command_while_they_mi
     robot = SimRobot(views=3, image_size=32, max_steps=60, render_frames=False)
     privileged, cameras = TeacherPolicy(), TeacherPolicy(sees="cameras")
     front = TeacherPolicy(sees="front", aim_scale=0.5)
+    searching = TeacherPolicy(sees="front", unseen="search")
     assert front.name == "teacher (sees front, aim x0.5)" and privileged.name == "teacher"
+    assert searching.name == "teacher (sees front, aim x1, searches when unseen)"
     unseen = side_only = 0
     try:
         robot.reset(3, "dt")
-        for policy in (privileged, front, cameras):
+        for policy in (privileged, front, cameras, searching):
             policy.start(robot, "box")
-        last, step = None, 0
+        last, last_yaw, step = None, None, 0
         while not robot.done:
             full = privileged.act(robot)
             seen = full.presence.astype(bool)
-            got, cams = front.act(robot), cameras.act(robot)
+            got, cams, search = front.act(robot), cameras.act(robot), searching.act(robot)
             if seen[0]:
                 assert got.yaw_rate == pytest.approx(0.5 * full.yaw_rate, abs=1e-9)
                 assert (got.vx, got.vy) == pytest.approx((full.vx, full.vy), abs=1e-9)
-                last = got.command
+                assert search.command == pytest.approx(full.command, abs=1e-9)
+                last, last_yaw = got.command, full.yaw_rate
             else:
                 unseen += 1
                 assert got.command == last and got.waypoints is None
+                assert search.command == (0.0, 0.0, np.copysign(robot.limits.yaw_rate, last_yaw))
             if seen.any():
                 assert cams.command == pytest.approx(full.command, abs=1e-9)
             side_only += bool(seen[1:].any() and not seen[0])

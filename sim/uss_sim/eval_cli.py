@@ -15,7 +15,7 @@ from .agreement import CommandAgreement
 from .episodes import MAX_STEPS, SPLITS
 from .evaluate import EvalReport, run_split
 from .metrics import aggregate
-from .policies import POLICIES, TEACHER_SEES, TeacherPolicy, make_policy
+from .policies import POLICIES, TEACHER_SEES, TEACHER_UNSEEN, TeacherPolicy, make_policy
 from .sim_robot import SimRobot
 
 PROMPTS = P.PROMPT_TYPES
@@ -61,6 +61,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--teacher-aim-noise", type=float, default=0.0,
                    help="with --policy teacher, add Gaussian noise of this standard deviation (radians) to that "
                         "bearing, drawn each step")  # fmt: skip
+    p.add_argument("--teacher-unseen", choices=TEACHER_UNSEEN, default="repeat",
+                   help="with --teacher-sees cameras|front, what it does while they miss the target: repeat its "
+                        "last command, or stop and turn on the spot at the yaw-rate limit the way it last "
+                        "turned")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--compare-teacher", action="store_true",
                    help="at every step also plan with the teacher and report how the policy's commands differ "
@@ -84,9 +88,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--video must end in .mp4 or .gif, got {args.video!r}")
     if policy_name == "csrt" and args.prompt == "text":
         parser.error("--policy csrt needs a spatial prompt (box, point or mask): CSRT starts from a box")
-    degraded = args.teacher_sees != "everything" or args.teacher_aim_scale != 1.0 or args.teacher_aim_noise != 0.0
+    degraded = (args.teacher_sees != "everything" or args.teacher_aim_scale != 1.0 or args.teacher_aim_noise != 0.0
+                or args.teacher_unseen != "repeat")  # fmt: skip
     if degraded and policy_name != "teacher":
-        parser.error("--teacher-sees, --teacher-aim-scale and --teacher-aim-noise are for --policy teacher")
+        parser.error("--teacher-sees, --teacher-aim-scale, --teacher-aim-noise and --teacher-unseen are for "
+                     "--policy teacher")  # fmt: skip
     if args.split == "at" and args.prompt != "text":
         print(
             "uss-eval: note: AT is meant for text prompts (a spatial prompt already grounds the twin)", file=sys.stderr
@@ -96,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
             policy = make_policy(policy_name, url=args.server, timeout=args.timeout, token=args.token)
         elif policy_name == "teacher":
             policy = TeacherPolicy(
-                sees=args.teacher_sees, aim_scale=args.teacher_aim_scale, aim_noise=args.teacher_aim_noise
+                sees=args.teacher_sees, aim_scale=args.teacher_aim_scale, aim_noise=args.teacher_aim_noise,
+                unseen=args.teacher_unseen,
             )
         else:
             policy = make_policy(policy_name)

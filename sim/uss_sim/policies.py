@@ -50,6 +50,9 @@ class Policy(Protocol):
 # What the teacher may know of the target: everything (privileged, the default), only what some camera of the
 # rig shows, or only what the front camera shows.
 TEACHER_SEES = ("everything", "cameras", "front")
+# What a teacher that cannot see the target does: repeat its last command (as the server's fallback follows the
+# previous plan), or stop and turn on the spot, at the yaw-rate limit, the way its last command turned.
+TEACHER_UNSEEN = ("repeat", "search")
 
 
 def scale_aim(waypoints: np.ndarray, scale: float, offset: float = 0.0) -> np.ndarray:
@@ -67,7 +70,8 @@ class TeacherPolicy:
 
     Degradations turn it into a measure of what a model's perception costs (docs/ARCHITECTURE.md, "What
     perception costs"): `sees` limits what it knows of the target to what the cameras show (when they do not
-    show it, it repeats its last command, as the server's fallback follows the previous plan); `aim_scale`
+    show it, `unseen` says what it does: repeat its last command, as the server's fallback follows the previous
+    plan, or turn on the spot the way that command turned, at the yaw-rate limit); `aim_scale`
     shrinks the bearing of its last waypoint, the one the yaw rate comes from, and `aim_noise` adds Gaussian
     noise of that standard deviation (radians) to it, drawn anew each step from the episode's seed.
     """
@@ -75,20 +79,28 @@ class TeacherPolicy:
     name = "teacher"
 
     def __init__(
-        self, teacher: Teacher | None = None, sees: str = "everything", aim_scale: float = 1.0, aim_noise: float = 0.0
+        self,
+        teacher: Teacher | None = None,
+        sees: str = "everything",
+        aim_scale: float = 1.0,
+        aim_noise: float = 0.0,
+        unseen: str = "repeat",
     ):
         if sees not in TEACHER_SEES:
             raise ValueError(f"teacher sees: expected one of {', '.join(TEACHER_SEES)}, got {sees!r}")
+        if unseen not in TEACHER_UNSEEN:
+            raise ValueError(f"teacher unseen: expected one of {', '.join(TEACHER_UNSEEN)}, got {unseen!r}")
         for what, value in (("aim scale", aim_scale), ("aim noise", aim_noise)):
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"teacher {what}: expected a finite number >= 0, got {value!r}")
         self.teacher = teacher or Teacher()
-        self.sees, self.aim_scale, self.aim_noise = sees, aim_scale, aim_noise
+        self.sees, self.aim_scale, self.aim_noise, self.unseen = sees, aim_scale, aim_noise, unseen
         self.last: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.rng = np.random.default_rng(0)
         if sees != "everything" or aim_scale != 1.0 or aim_noise != 0.0:
             noise = f" + {aim_noise:g} rad noise" if aim_noise else ""
-            self.name = f"teacher (sees {sees}, aim x{aim_scale:g}{noise})"
+            lost = "" if sees == "everything" or unseen == "repeat" else ", searches when unseen"
+            self.name = f"teacher (sees {sees}, aim x{aim_scale:g}{noise}{lost})"
 
     def start(self, robot: SimRobot, prompt: str) -> None:
         self.last = (0.0, 0.0, 0.0)
@@ -98,6 +110,9 @@ class TeacherPolicy:
         plan = self.teacher.plan(robot.world)
         presence = plan.visibility.astype(np.float32)
         if not self._sees_target(plan.visibility):
+            if self.unseen == "search":
+                yaw = math.copysign(self.teacher.limits.yaw_rate, self.last[2])
+                return Action(0.0, 0.0, yaw, presence=presence)
             return Action(*self.last, presence=presence)
         waypoints = plan.waypoints
         if self.aim_scale != 1.0 or self.aim_noise > 0:
