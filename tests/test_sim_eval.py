@@ -58,6 +58,9 @@ def test_bad_arguments_are_refused(capsys):
     with pytest.raises(SystemExit):
         main(["--policy", "still", "--teacher-sees", "front"])
     assert "are for --policy teacher" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--policy", "teacher", "--teacher-unseen", "search"])
+    assert "--teacher-unseen needs --teacher-sees cameras or front" in capsys.readouterr().err
 
 
 def test_a_degraded_teacher_is_labelled_as_such_in_its_report(tmp_path):

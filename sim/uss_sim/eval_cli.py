@@ -53,8 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for a server reply")
     p.add_argument("--teacher-sees", choices=TEACHER_SEES, default="everything",
                    help="with --policy teacher, what it knows of the target: everything (privileged), only what "
-                        "some camera shows, or only what the front camera shows; unseen, it repeats its last "
-                        "command (the server's fallback). Measures what a model's perception costs")  # fmt: skip
+                        "some camera shows, or only what the front camera shows (see --teacher-unseen). Measures "
+                        "what a model's perception costs")  # fmt: skip
     p.add_argument("--teacher-aim-scale", type=float, default=1.0,
                    help="with --policy teacher, multiply the bearing of its last waypoint (the yaw rate's source) "
                         "by this (e.g. 0.33: a model that turns a third as much)")  # fmt: skip
@@ -93,6 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     if degraded and policy_name != "teacher":
         parser.error("--teacher-sees, --teacher-aim-scale, --teacher-aim-noise and --teacher-unseen are for "
                      "--policy teacher")  # fmt: skip
+    if args.teacher_unseen != "repeat" and args.teacher_sees == "everything":
+        parser.error("--teacher-unseen needs --teacher-sees cameras or front (a teacher that sees everything never "
+                     "loses the target)")  # fmt: skip
     if args.split == "at" and args.prompt != "text":
         print(
             "uss-eval: note: AT is meant for text prompts (a spatial prompt already grounds the twin)", file=sys.stderr

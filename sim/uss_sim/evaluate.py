@@ -15,6 +15,7 @@ from tqdm import tqdm
 from .agreement import CommandAgreement
 from .metrics import EpisodeResult, SplitMetrics, aggregate
 from .policies import Policy
+from .report_files import report_paths
 from .sim_robot import SimRobot
 from .video import VideoRecorder
 
@@ -71,15 +72,6 @@ def run_split(
         m = aggregate(results)
         bar.set_postfix(SR=f"{m.sr:.0f}", TR=f"{m.tr:.0f}", CR=f"{m.cr:.0f}", last=r.outcome)
     return results
-
-
-def report_paths(name: str | Path) -> tuple[Path, Path]:
-    """NAME.md and NAME.json. NAME may end in .md or .json; any other dot stays part of the name
-    (dt_aim_0.33 -> dt_aim_0.33.md, where Path.with_suffix would give dt_aim_0.md)."""
-    path = Path(name)
-    if path.suffix in (".md", ".json"):
-        path = path.with_suffix("")
-    return path.with_name(path.name + ".md"), path.with_name(path.name + ".json")
 
 
 @dataclass

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .episodes import SPLITS
-from .evaluate import report_paths
 from .metrics import EpisodeResult, SplitMetrics, aggregate
+from .report_files import report_paths
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,15 @@
+"""Where a report named NAME goes: NAME.md (the table) and NAME.json (the same numbers), for uss-eval and
+uss-eval-summary alike. Kept apart from evaluate.py so that the summary tool does not import the simulator."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def report_paths(name: str | Path) -> tuple[Path, Path]:
+    """NAME.md and NAME.json. NAME may end in .md or .json; any other dot stays part of the name
+    (dt_aim_0.33 -> dt_aim_0.33.md, where Path.with_suffix would give dt_aim_0.md)."""
+    path = Path(name)
+    if path.suffix in (".md", ".json"):
+        path = path.with_suffix("")
+    return path.with_name(path.name + ".md"), path.with_name(path.name + ".json")
