@@ -142,6 +142,19 @@ def model_config(args: argparse.Namespace) -> USSConfig:
     return cfg.replace(vision=with_trainable_blocks(cfg.vision, args.trainable_blocks), **config_changes(args))
 
 
+# The loss weights the command line may set, in the order they are checked: (config field, whether 0 is allowed);
+# each flag is its field's name with dashes (--lambda-pres sets lambda_pres).
+_LOSS_WEIGHTS = (
+    ("lambda_token", True),
+    ("lambda_wm", True),
+    ("control_waypoint_weight", False),
+    ("lambda_pres", True),
+    ("presence_pos_weight", False),
+    ("lambda_attn", True),
+    ("lambda_pos", True),
+)
+
+
 def config_changes(args: argparse.Namespace) -> dict:
     """The config fields the command line sets (--trainable-blocks aside), checked."""
     changes = {}
@@ -161,34 +174,13 @@ def config_changes(args: argparse.Namespace) -> dict:
         changes["petr_on_tokens"] = True
     if args.command_input:
         changes["command_input"] = True
-    if args.lambda_token is not None:
-        if not args.lambda_token >= 0:
-            raise ValueError(f"--lambda-token: expected >= 0, got {args.lambda_token}")
-        changes["lambda_token"] = args.lambda_token
-    if args.lambda_wm is not None:
-        if not args.lambda_wm >= 0:
-            raise ValueError(f"--lambda-wm: expected >= 0, got {args.lambda_wm}")
-        changes["lambda_wm"] = args.lambda_wm
-    if args.control_waypoint_weight is not None:
-        if not args.control_waypoint_weight > 0:
-            raise ValueError(f"--control-waypoint-weight: expected > 0, got {args.control_waypoint_weight}")
-        changes["control_waypoint_weight"] = args.control_waypoint_weight
-    if args.lambda_pres is not None:
-        if not args.lambda_pres >= 0:
-            raise ValueError(f"--lambda-pres: expected >= 0, got {args.lambda_pres}")
-        changes["lambda_pres"] = args.lambda_pres
-    if args.presence_pos_weight is not None:
-        if not args.presence_pos_weight > 0:
-            raise ValueError(f"--presence-pos-weight: expected > 0, got {args.presence_pos_weight}")
-        changes["presence_pos_weight"] = args.presence_pos_weight
-    if args.lambda_attn is not None:
-        if not args.lambda_attn >= 0:
-            raise ValueError(f"--lambda-attn: expected >= 0, got {args.lambda_attn}")
-        changes["lambda_attn"] = args.lambda_attn
-    if args.lambda_pos is not None:
-        if not args.lambda_pos >= 0:
-            raise ValueError(f"--lambda-pos: expected >= 0, got {args.lambda_pos}")
-        changes["lambda_pos"] = args.lambda_pos
+    for field, zero_allowed in _LOSS_WEIGHTS:
+        value = getattr(args, field)
+        if value is None:
+            continue
+        if not (value >= 0 if zero_allowed else value > 0):
+            raise ValueError(f"--{field.replace('_', '-')}: expected {'>= 0' if zero_allowed else '> 0'}, got {value}")
+        changes[field] = value
     return changes
 
 
