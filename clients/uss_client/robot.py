@@ -358,11 +358,17 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="uss-robot: %(levelname)s %(message)s")
     if threading.current_thread() is not threading.main_thread():  # embedded (tests): leave signals alone
         return run_replay(args) if args.replay is not None else run_robot(args)
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)  # `kill` stops the robot as Ctrl-C does
+    # Ctrl-C and `kill` both raise KeyboardInterrupt where the loop is. Left at Python's default, SIGINT would go
+    # to asyncio.run's own handler instead, which only cancels the main task, and on Python 3.11 asyncio.wait_for
+    # can swallow that cancellation when its awaitable finishes at the same moment, leaving the robot driving on
+    # (the likely cause of tests/test_client_robot.py::test_ctrl_c_stops_the_robot timing out in two full CI runs
+    # of session 11; it never did alone).
+    previous = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         return run_replay(args) if args.replay is not None else run_robot(args)
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 if __name__ == "__main__":
