@@ -1,7 +1,6 @@
 """The teacher tracker: near-perfect on STT, labels that are motions the robot can make, and the dataset
 writer's episodes read back as documented in sim/README.md."""
 
-import json
 
 import numpy as np
 import pytest
@@ -86,24 +85,6 @@ def test_teacher_yaw_label_points_at_the_target_now():
         robot.close()
 
 
-def test_turn_away_holds_the_yaw_rate_and_puts_the_target_in_a_side_camera():
-    robot = SimRobot(views=3, image_size=32, max_steps=150, render_frames=False)
-    try:
-        plain = record_episode(robot, seed=3, split="dt", noise=0.0)
-        turned = record_episode(robot, seed=3, split="dt", noise=0.0, turn_away=0.05)
-        with pytest.raises(ValueError, match=r"turn_away must be a chance per step in \[0, 1\]"):
-            record_episode(robot, 0, "stt", turn_away=1.5)
-    finally:
-        robot.close()
-    held = np.isclose(np.abs(turned["commands"][:, 2]), 0.8)  # the executed command, after the base's clamp
-    runs = np.diff(np.flatnonzero(np.diff(np.concatenate([[0], held.astype(int), [0]]))))[::2]  # lengths held
-    assert len(runs) >= 2 and all(8 <= n <= 15 for n in runs[:-1]), runs  # the last may be cut by the episode end
-    assert not np.allclose(turned["teacher_commands"][held, 2], turned["commands"][held, 2])  # labels: the teacher's
-    side = [int((~ep["visibility"][:, 0] & ep["visibility"].any(1)).sum()) for ep in (plain, turned)]
-    assert side[1] > side[0], side
-    assert json.loads(str(turned["meta"]))["turn_away"] == 0.05
-
-
 def test_scale_aim_turns_only_the_last_waypoint_and_keeps_its_distance():
     wp = np.array([[0.4, 0.1], [0.0, 2.0]])  # last waypoint straight to the left: bearing pi/2
     got = scale_aim(wp, 0.5)
@@ -139,14 +120,15 @@ def test_a_teacher_limited_to_its_cameras_repeats_its_last_command_while_they_mi
             seen = full.presence.astype(bool)
             got, cams, search = front.act(robot), cameras.act(robot), searching.act(robot)
             if seen[0]:
-                assert got.yaw_rate == pytest.approx(0.5 * full.yaw_rate, abs=1e-9)
+                if abs(full.yaw_rate) < robot.limits.max_yaw_rate:  # the velocity rule saturates at the limit
+                    assert got.yaw_rate == pytest.approx(0.5 * full.yaw_rate, abs=1e-9)
                 assert (got.vx, got.vy) == pytest.approx((full.vx, full.vy), abs=1e-9)
                 assert search.command == pytest.approx(full.command, abs=1e-9)
                 last, last_yaw = got.command, full.yaw_rate
             else:
                 unseen += 1
                 assert got.command == last and got.waypoints is None
-                assert search.command == (0.0, 0.0, np.copysign(robot.limits.yaw_rate, last_yaw))
+                assert search.command == (0.0, 0.0, np.copysign(robot.limits.max_yaw_rate, last_yaw))
             if seen.any():
                 assert cams.command == pytest.approx(full.command, abs=1e-9)
             side_only += bool(seen[1:].any() and not seen[0])

@@ -7,17 +7,19 @@ import numpy as np
 import pytest
 from uss_sim import SimRobot
 from uss_sim.episodes import make_episode
-from uss_sim.geometry import CameraRig, rig_intrinsics, rig_poses
+from uss_sim.geometry import CameraRig
 from uss_sim.prompts import box_contains_mask, point_on_mask
 
 from uss_serve.model_config import default_intrinsics, default_poses, get_config
 
 
-def test_rig_uses_the_model_configs_camera_conventions():
+def test_rig_is_the_model_configs():
     cfg = get_config("tiny")
-    np.testing.assert_allclose(rig_poses(3), default_poses(3), atol=1e-6)
-    np.testing.assert_allclose(rig_poses(1), default_poses(1), atol=1e-6)
-    np.testing.assert_allclose(rig_intrinsics(cfg.image_size), default_intrinsics(cfg), atol=1e-5)
+    rig = CameraRig(3, cfg.image_size)
+    np.testing.assert_array_equal(rig.poses, default_poses(3))
+    np.testing.assert_array_equal(rig.intrinsics, np.tile(default_intrinsics(cfg), (3, 1)))
+    with pytest.raises(ValueError, match="image_size must be an int >= 16"):
+        CameraRig(3, 8)
 
 
 def test_projection_follows_robot_and_camera_frames():

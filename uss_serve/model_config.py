@@ -67,6 +67,8 @@ PROMPT_OUTPUTS = (
     "mask_anchor",  # f32 [b, p, c], V_1 + Flatten(phi(m_1)), stored in the memory's anchor slot
 )
 PROMPT_TYPES = P.PROMPT_TYPES  # the wire protocol owns the list
+NUM_WAYPOINTS = 10  # M future waypoints of a plan (paper)
+WAYPOINT_DT = 0.5  # seconds between consecutive waypoints, and the velocity rule's horizon (reading)
 
 
 @dataclass(frozen=True)
@@ -117,8 +119,8 @@ class USSConfig:
     dim: int = 256  # planner hidden width C_v (tokens projected vision.width -> dim)
     prompt_dim: int = 256  # prompt embedding width before the prompt MLP
     num_queries: int = 10  # K_q abstraction queries per view
-    num_waypoints: int = 10  # M future waypoints
-    waypoint_dt: float = 0.5  # seconds between consecutive waypoints (reading; the paper does not say)
+    num_waypoints: int = NUM_WAYPOINTS
+    waypoint_dt: float = WAYPOINT_DT
     memory_length: int = 16  # frames per view in the memory bank (0 disables memory)
     memory_layers: int = 2
     memory_heads: int = 8
@@ -280,15 +282,23 @@ def get_config(name: str) -> USSConfig:
 # --- example inputs: used by tests, the exporter (tracing) and the server's warm-up alike --------------
 
 
-def default_intrinsics(cfg: USSConfig, hfov_rad: float = np.pi / 2) -> np.ndarray:
-    """(fx, fy, cx, cy) in model-input pixels for a square pinhole camera of the given horizontal FOV."""
-    size = cfg.image_size
-    f = (size / 2) / np.tan(hfov_rad / 2)
-    return np.array([f, f, size / 2, size / 2], dtype=np.float32)
+DEFAULT_HFOV = np.pi / 2  # radians: the rig's horizontal field of view (EVT-Bench's 90 degrees)
+CAMERA_HEIGHT = 1.2  # metres above the floor, every camera of the rig
+
+
+def pinhole_intrinsics(image_size: int, hfov_rad: float = DEFAULT_HFOV) -> np.ndarray:
+    """(fx, fy, cx, cy) in pixels of a square pinhole image of side `image_size` and horizontal FOV `hfov_rad`."""
+    f = (image_size / 2) / np.tan(hfov_rad / 2)
+    return np.array([f, f, image_size / 2, image_size / 2], dtype=np.float32)
+
+
+def default_intrinsics(cfg: USSConfig, hfov_rad: float = DEFAULT_HFOV) -> np.ndarray:
+    """(fx, fy, cx, cy) in model-input pixels of the rig's cameras."""
+    return pinhole_intrinsics(cfg.image_size, hfov_rad)
 
 
 def default_poses(views: int) -> np.ndarray:
-    """Camera-in-robot poses [v, 7] for the simulated rig: front, left (+90 deg yaw), right (-90 deg).
+    """Camera-in-robot poses [v, 7] of the rig (the simulator's too): front, left (+90 deg yaw), right (-90 deg).
 
     Camera axes are OpenCV's (+z forward, +x right, +y down); the robot frame is +x forward, +y left, +z up.
     The rotation from camera to robot for the front camera maps z->x, x->-y, y->-z.
@@ -299,7 +309,7 @@ def default_poses(views: int) -> np.ndarray:
         r_front = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], dtype=np.float64)
         c, s = np.cos(yaw), np.sin(yaw)
         r_yaw = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-        out.append([0.0, 0.0, 1.2, *_rotation_to_quaternion(r_yaw @ r_front)])
+        out.append([0.0, 0.0, CAMERA_HEIGHT, *_rotation_to_quaternion(r_yaw @ r_front)])
     return np.asarray(out, dtype=np.float32)
 
 

@@ -7,32 +7,9 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from uss_serve.velocity import VelocityLimits
+
 DEFAULT_MODEL = Path(__file__).parent / "models" / "uss-tiny.onnx"
-
-
-@dataclass(frozen=True)
-class VelocityLimits:
-    """Limits of the velocity command, robot frame (+x forward, +y left, +yaw counter-clockwise).
-
-    Defaults suit a Unitree G1 walking indoors. Accelerations are None (off) unless set.
-    """
-
-    max_forward: float = 1.0  # m/s, +x
-    max_backward: float = 0.3  # m/s, magnitude of -x
-    max_lateral: float = 0.5  # m/s, |y|
-    max_yaw_rate: float = 1.0  # rad/s, |yaw rate|
-    max_linear_accel: float | None = None  # m/s^2 on (vx, vy), applied against the previous command
-    max_yaw_accel: float | None = None  # rad/s^2
-
-    def __post_init__(self) -> None:
-        for name in ("max_forward", "max_backward", "max_lateral", "max_yaw_rate"):
-            value = getattr(self, name)
-            if not value >= 0:
-                raise ValueError(f"{name} must be >= 0, got {value!r}")
-        for name in ("max_linear_accel", "max_yaw_accel"):
-            value = getattr(self, name)
-            if value is not None and not value > 0:
-                raise ValueError(f"{name} must be > 0 or unset, got {value!r}")
 
 
 COMMAND_FEEDS = ("sent", "zeros")

@@ -26,7 +26,7 @@ from uss_serve import core
 from uss_serve import model_config as mc
 from uss_serve.engine import Engine
 from uss_serve.prompt_encoding import EncodedPrompt, PromptSpec, encode
-from uss_serve.settings import VelocityLimits
+from uss_serve.velocity import VelocityLimits, plan_to_velocity
 
 PRESENCE_THRESHOLD = 0.5  # paper: fall back when every view's presence probability is below this
 JPEG_SOI = b"\xff\xd8"  # every JPEG starts with this marker; cheap early refusal of other bytes
@@ -328,24 +328,7 @@ class TrackState:
         return plan[1:].astype(np.float32)
 
     def _velocity(self, plan: np.ndarray, dt: float | None) -> np.ndarray:
-        if len(plan) == 0:
-            return np.zeros(3)  # nothing left to follow: stand still
-        lim = self.limits
-        return np.asarray(
-            core.waypoints_to_velocity(
-                plan.astype(np.float64),
-                self.cfg.waypoint_dt,
-                max_forward=lim.max_forward,
-                max_backward=lim.max_backward,
-                max_lateral=lim.max_lateral,
-                max_yaw_rate=lim.max_yaw_rate,
-                previous=None if self.command is None else tuple(self.command),
-                dt=dt,
-                max_linear_accel=lim.max_linear_accel,
-                max_yaw_accel=lim.max_yaw_accel,
-            ),
-            np.float64,
-        )
+        return plan_to_velocity(plan, self.cfg.waypoint_dt, self.limits, self.command, dt)
 
     # --- opening an epoch: start and re-prompt -----------------------------------------------------------
     def open(

@@ -13,7 +13,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from .episodes import SPLITS, EpisodeSpec, make_episode  # noqa: E402
 from .metrics import EpisodeResult, EpisodeTracker, SplitMetrics, VisibilityRule, aggregate, evaluate_trajectory  # noqa: E402
 from .prompts import Prompts  # noqa: E402
-from .sim_robot import CONTROL_DT, Observation, RobotLimits, SimRobot  # noqa: E402
+from .sim_robot import CONTROL_DT, Observation, SimRobot  # noqa: E402
 from .teacher import Teacher, TeacherPlan  # noqa: E402
 
 __all__ = [
@@ -24,7 +24,6 @@ __all__ = [
     "EpisodeTracker",
     "Observation",
     "Prompts",
-    "RobotLimits",
     "SimRobot",
     "SplitMetrics",
     "Teacher",

@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .control import waypoints_to_velocity
+from uss_serve.velocity import plan_to_velocity
+
 from .sim_robot import SimRobot
 from .teacher import Teacher
 
@@ -31,7 +32,7 @@ class CommandAgreement:
     def add(self, robot: SimRobot, command: tuple[float, float, float]) -> None:
         """Record the policy's `command` for the robot's current state beside the teacher's for that state."""
         plan = self.teacher.plan(robot.world)
-        wanted = waypoints_to_velocity(plan.waypoints, self.teacher.waypoint_dt)
+        wanted = plan_to_velocity(plan.waypoints, self.teacher.waypoint_dt, robot.limits)
         self.policy_commands.append(robot.limits.clamp(*command)[0])  # the limits the robot will apply
         self.teacher_commands.append(robot.limits.clamp(*wanted)[0])
 

@@ -15,18 +15,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .control import NUM_WAYPOINTS, WAYPOINT_DT, waypoints_to_velocity
+from uss_serve.model_config import NUM_WAYPOINTS, WAYPOINT_DT
+from uss_serve.velocity import plan_to_velocity
+
 from .episodes import MAX_STEPS
 from .sim_robot import CONTROL_DT, SimRobot
 from .teacher import Teacher
 
 FORMAT_VERSION = 1
 NOISE_SCALE = np.array([0.25, 0.15, 0.3])  # (m/s, m/s, rad/s) of command noise at noise = 1
-# A turn-away (record_episode's turn_away): the executed yaw rate is held at +-TURN_AWAY_RATE for a number of
-# steps drawn from TURN_AWAY_STEPS, so the robot faces 0.6-1.2 rad off the teacher's heading and the target
-# passes into a side camera or out of view; then the teacher's own command brings it back.
-TURN_AWAY_RATE = 0.8  # rad/s
-TURN_AWAY_STEPS = (8, 15)  # 0.1 s steps, inclusive
 
 
 def record_episode(
@@ -34,7 +31,6 @@ def record_episode(
     seed: int,
     split: str,
     noise: float = 0.0,
-    turn_away: float = 0.0,
     teacher: Teacher | None = None,
     drive: Callable[[np.ndarray], np.ndarray] | None = None,
     start: Callable[[], None] | None = None,
@@ -44,13 +40,7 @@ def record_episode(
     By default the teacher's own command (plus `noise`) drives. `drive(teacher_command) -> command` lets
     another policy drive instead (the DAgger round); it is called once per step after the observation is
     recorded. `start()` runs right after the robot is reset (e.g. to open a policy's session).
-
-    turn_away: chance per step, while none is running, that a turn-away starts (TURN_AWAY_RATE): recovery states
-    with the target in a side camera, which the teacher's own centred driving almost never reaches (0.1% of its
-    frames; docs/ARCHITECTURE.md, "History dropout, and the target in a side camera"). Labels stay the teacher's.
     """
-    if not 0 <= turn_away <= 1:
-        raise ValueError(f"turn_away must be a chance per step in [0, 1], got {turn_away!r}")
     if not noise >= 0:
         raise ValueError(f"noise must be >= 0 (a multiple of {NOISE_SCALE.tolist()} m/s, m/s, rad/s), got {noise!r}")
     teacher = teacher or Teacher(limits=robot.limits)
@@ -59,10 +49,9 @@ def record_episode(
     if start is not None:
         start()
     frames, wps, vis, cmds, tcmds, rposes, tposes, pixels = [], [], [], [], [], [], [], []
-    turning, turn_rate = 0, 0.0  # steps left of the running turn-away, its yaw rate
     while not robot.done:
         plan = teacher.plan(robot.world)  # the label for the state the robot is actually in
-        tcmd = np.array(waypoints_to_velocity(plan.waypoints, teacher.waypoint_dt))
+        tcmd = plan_to_velocity(plan.waypoints, teacher.waypoint_dt, teacher.limits)
         frames.append(robot.frames().copy())
         wps.append(plan.waypoints)
         vis.append(plan.visibility)
@@ -74,12 +63,6 @@ def record_episode(
             cmd = drive(tcmd)
         else:
             cmd = tcmd + (rng.normal(0.0, 1.0, 3) * NOISE_SCALE * noise if noise > 0 else 0.0)
-            if turn_away > 0 and turning == 0 and rng.random() < turn_away:
-                turning = int(rng.integers(TURN_AWAY_STEPS[0], TURN_AWAY_STEPS[1] + 1))
-                turn_rate = TURN_AWAY_RATE * rng.choice((-1.0, 1.0))
-            if turning > 0:
-                cmd = np.array([cmd[0], cmd[1], turn_rate])
-                turning -= 1
         robot.apply(*cmd)
         cmds.append(robot.last_command.copy())  # after the base's clamping
     result = robot.result()
@@ -102,7 +85,6 @@ def record_episode(
         "waypoint_dt_s": WAYPOINT_DT,
         "num_waypoints": NUM_WAYPOINTS,
         "noise": float(noise),
-        "turn_away": float(turn_away),
         "max_steps": robot.max_steps,
     }
     return {

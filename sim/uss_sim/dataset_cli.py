@@ -21,7 +21,6 @@ from .dataset import FORMAT_VERSION, episode_path, record_episode, write_episode
 from .episodes import MAX_STEPS, SPLITS
 from .sim_robot import SimRobot
 
-_INDEX_DEFAULTS = {"turn_away": 0.0}  # what an index written before the setting existed was recorded with
 _robot: SimRobot | None = None
 _args: dict = {}
 
@@ -33,7 +32,7 @@ def _init_worker(args: dict) -> None:
 
 
 def _one(seed: int) -> tuple[int, str, int, str]:
-    ep = record_episode(_robot, seed, _args["split"], _args["noise"], _args["turn_away"])
+    ep = record_episode(_robot, seed, _args["split"], _args["noise"])
     path = write_episode(episode_path(_args["out"], _args["split"], seed), ep)
     return seed, path.name, int(ep["frames"].shape[0]), json.loads(str(ep["meta"]))["outcome"]["outcome"]
 
@@ -54,7 +53,7 @@ def _done_rows(out: Path, split: str, cfg: dict) -> list[tuple[int, str, int, st
         return []
     index = json.loads(path.read_text())
     keys = [k for k in cfg if k != "out"]  # the same folder may be named by another path
-    settings = {k: index.get(k, _INDEX_DEFAULTS.get(k)) for k in keys}
+    settings = {k: index.get(k) for k in keys}
     if index.get("format_version") != FORMAT_VERSION or settings != {k: cfg[k] for k in keys}:
         raise SystemExit(f"uss-sim-data: error: {path} was written with other settings ({settings}); "
                          f"use another --out or remove it")  # fmt: skip
@@ -73,18 +72,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-steps", type=int, default=MAX_STEPS, help="episode cap, 0.1 s steps")
     p.add_argument("--noise", type=float, default=0.3, help="command noise on the executed action (labels stay "
                    "the teacher's), as a multiple of (0.25 m/s, 0.15 m/s, 0.3 rad/s)")
-    p.add_argument("--turn-away", type=float, default=0.0,
-                   help="chance per step that the executed yaw rate is held at +-0.8 rad/s for 0.8-1.5 s, so the "
-                        "data holds the teacher recovering a target seen in a side camera (0 = off)")
     p.add_argument("--workers", type=int, default=1, help="processes (each renders on one core)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (logs of long runs)")
     args = p.parse_args(argv)
     if args.episodes < 1 or args.seed < 0 or args.workers < 1 or args.noise < 0:
         p.error("--episodes and --workers must be >= 1, --seed and --noise >= 0")
-    if not 0 <= args.turn_away <= 1:
-        p.error(f"--turn-away: expected a chance per step in [0, 1], got {args.turn_away}")
     cfg = {"split": args.split, "views": args.views, "image_size": args.image_size, "max_steps": args.max_steps,
-           "noise": args.noise, "turn_away": args.turn_away, "out": str(args.out)}
+           "noise": args.noise, "out": str(args.out)}
     args.out.mkdir(parents=True, exist_ok=True)
     rows = _done_rows(args.out, args.split, cfg)
     done = {r[0] for r in rows}

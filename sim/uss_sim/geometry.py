@@ -6,9 +6,8 @@ Frames and units (the project's conventions, docs/ARCHITECTURE.md):
   camera : OpenCV axes, +z optical axis, +x right, +y down. Poses are camera-in-robot (x, y, z, qw, qx, qy, qz).
   pixels : (u, v) = (column, row), origin at the top-left corner of the top-left pixel.
 
-The rig mirrors `uss_serve.model_config.default_poses` / `default_intrinsics` (front, left +90 deg, right
--90 deg yaw, 1.2 m high, 90 deg horizontal FOV). It is re-derived here so that the simulator installs without
-the server; tests/test_sim_world.py checks that both give the same numbers.
+The rig is the model's (`uss_serve.model_config.default_poses` and `pinhole_intrinsics`: front, left +90 deg,
+right -90 deg yaw, 1.2 m high, 90 deg horizontal FOV), so the simulator renders what a served model expects.
 """
 
 from __future__ import annotations
@@ -17,15 +16,10 @@ import math
 
 import numpy as np
 
-CAMERA_HEIGHT = 1.2  # metres above the floor, as in model_config.default_poses
-DEFAULT_HFOV = math.pi / 2  # radians, horizontal field of view (EVT-Bench and model_config)
-VIEW_YAWS = (0.0, math.pi / 2, -math.pi / 2)  # front, left, right; radians, CCW about robot +z
+from uss_serve import model_config as mc
+
+DEFAULT_HFOV = mc.DEFAULT_HFOV
 VIEW_NAMES = ("front", "left", "right")
-
-# Camera axes (OpenCV) expressed in the robot frame for the front camera: optical z -> robot x, cam x (right)
-# -> robot -y, cam y (down) -> robot -z.
-_R_FRONT = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-
 
 def wrap_angle(a):
     """Angle(s) in radians wrapped into [-pi, pi); floats and numpy arrays alike."""
@@ -50,42 +44,19 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     )
 
 
-def matrix_to_quat(r: np.ndarray) -> np.ndarray:
-    """(w, x, y, z) of a proper rotation matrix, w >= 0."""
-    w = math.sqrt(max(0.0, 1.0 + r[0, 0] + r[1, 1] + r[2, 2])) / 2
-    x = math.sqrt(max(0.0, 1.0 + r[0, 0] - r[1, 1] - r[2, 2])) / 2
-    y = math.sqrt(max(0.0, 1.0 - r[0, 0] + r[1, 1] - r[2, 2])) / 2
-    z = math.sqrt(max(0.0, 1.0 - r[0, 0] - r[1, 1] + r[2, 2])) / 2
-    x = math.copysign(x, r[2, 1] - r[1, 2])
-    y = math.copysign(y, r[0, 2] - r[2, 0])
-    z = math.copysign(z, r[1, 0] - r[0, 1])
-    q = np.array([w, x, y, z])
-    return q / np.linalg.norm(q)
-
-
 def check_views(views: int) -> int:
     if views not in (1, 3):
         raise ValueError(f"views must be 1 (front camera) or 3 (front, left, right), got {views!r}")
     return views
 
 
-def rig_poses(views: int) -> np.ndarray:
-    """Camera-in-robot poses f32 [v, 7] = (x, y, z, qw, qx, qy, qz), OpenCV camera axes."""
-    check_views(views)
-    out = []
-    for yaw in VIEW_YAWS[:views]:
-        out.append([0.0, 0.0, CAMERA_HEIGHT, *matrix_to_quat(rot_z(yaw) @ _R_FRONT)])
-    return np.asarray(out, dtype=np.float32)
-
-
 def rig_intrinsics(image_size: int, hfov: float = DEFAULT_HFOV) -> np.ndarray:
-    """(fx, fy, cx, cy) in pixels of a square pinhole image of side `image_size` and horizontal FOV `hfov`."""
+    """(fx, fy, cx, cy) in pixels of one camera of the rig rendering `image_size` square images."""
     if not isinstance(image_size, int) or image_size < 16:
         raise ValueError(f"image_size must be an int >= 16 pixels, got {image_size!r}")
     if not 0.1 < hfov < math.pi - 0.1:
         raise ValueError(f"hfov must be in (0.1, pi - 0.1) radians, got {hfov!r}")
-    f = (image_size / 2) / math.tan(hfov / 2)
-    return np.array([f, f, image_size / 2, image_size / 2], dtype=np.float32)
+    return mc.pinhole_intrinsics(image_size, hfov)
 
 
 def robot_to_world(pose: np.ndarray) -> np.ndarray:
@@ -118,7 +89,7 @@ class CameraRig:
         self.image_size = image_size
         self.hfov = hfov
         self.intrinsics = np.tile(rig_intrinsics(image_size, hfov), (views, 1))  # f32 [v, 4]
-        self.poses = rig_poses(views)  # f32 [v, 7], camera-in-robot
+        self.poses = mc.default_poses(check_views(views))  # f32 [v, 7], camera-in-robot
         # robot_from_camera rotations [v, 3, 3] and camera positions in the robot frame [v, 3]
         self.r_robot_cam = np.stack([quat_to_matrix(p[3:]) for p in self.poses.astype(np.float64)])
         self.t_robot_cam = self.poses[:, :3].astype(np.float64)

@@ -14,7 +14,8 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from .control import waypoints_to_velocity
+from uss_serve.velocity import plan_to_velocity
+
 from .sim_robot import SimRobot
 from .teacher import Teacher
 
@@ -111,14 +112,14 @@ class TeacherPolicy:
         presence = plan.visibility.astype(np.float32)
         if not self._sees_target(plan.visibility):
             if self.unseen == "search":
-                yaw = math.copysign(self.teacher.limits.yaw_rate, self.last[2])
+                yaw = math.copysign(self.teacher.limits.max_yaw_rate, self.last[2])
                 return Action(0.0, 0.0, yaw, presence=presence)
             return Action(*self.last, presence=presence)
         waypoints = plan.waypoints
         if self.aim_scale != 1.0 or self.aim_noise > 0:
             offset = float(self.rng.normal(0.0, self.aim_noise)) if self.aim_noise > 0 else 0.0
             waypoints = scale_aim(waypoints, self.aim_scale, offset)
-        self.last = waypoints_to_velocity(waypoints, self.teacher.waypoint_dt)
+        self.last = tuple(map(float, plan_to_velocity(waypoints, self.teacher.waypoint_dt, self.teacher.limits)))
         return Action(*self.last, np.asarray(waypoints, np.float32), presence)
 
     def _sees_target(self, visibility: np.ndarray) -> bool:

@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from uss_serve.velocity import VelocityLimits
+
 from .episodes import MAX_STEPS, EpisodeSpec, check_split, make_episode
 from .geometry import DEFAULT_HFOV, CameraRig, check_views
 from .metrics import EpisodeResult, EpisodeTracker, VisibilityRule
@@ -28,22 +30,6 @@ from .world import World
 
 CONTROL_DT = 0.1  # seconds per control step (10 Hz)
 SUBSTEPS = 4  # integration substeps per control step (EVT-Bench integrates at 1/40 s)
-
-
-@dataclass(frozen=True)
-class RobotLimits:
-    """Velocity limits of the base, robot frame. Defaults equal uss-serve's default command limits
-    (uss_serve.settings.VelocityLimits), so the teacher baseline moves under the same limits as a model."""
-
-    vx: tuple[float, float] = (-0.3, 1.0)  # m/s, forward positive
-    vy: float = 0.5  # m/s, |lateral|
-    yaw_rate: float = 1.0  # rad/s, |yaw rate|
-
-    def clamp(self, vx: float, vy: float, yaw_rate: float) -> tuple[np.ndarray, bool]:
-        cmd = np.array(
-            [np.clip(vx, *self.vx), np.clip(vy, -self.vy, self.vy), np.clip(yaw_rate, -self.yaw_rate, self.yaw_rate)]
-        )
-        return cmd, bool(np.any(cmd != np.array([vx, vy, yaw_rate])))
 
 
 @dataclass
@@ -65,7 +51,7 @@ class SimRobot:
         image_size: int = 128,
         hfov: float = DEFAULT_HFOV,
         max_steps: int = MAX_STEPS,
-        limits: RobotLimits | None = None,
+        limits: VelocityLimits | None = None,
         render_frames: bool = True,
     ):
         """render_frames: draw the camera frames at every step together with the metric's segmentation (one
@@ -74,7 +60,7 @@ class SimRobot:
         if not (isinstance(max_steps, int) and max_steps > 0):
             raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
         self.max_steps = max_steps
-        self.limits = limits or RobotLimits()
+        self.limits = limits or VelocityLimits()  # the base saturates commands at the server's default limits
         self.render_frames = bool(render_frames)
         self.rule = VisibilityRule.for_camera(image_size, hfov)
         self.world: World | None = None

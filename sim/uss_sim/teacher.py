@@ -33,11 +33,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .control import NUM_WAYPOINTS, WAYPOINT_DT, waypoints_to_velocity
+from uss_serve.model_config import NUM_WAYPOINTS, WAYPOINT_DT
+from uss_serve.velocity import VelocityLimits, plan_to_velocity
+
 from .geometry import world_to_robot_xy
 from .mjcf import ROBOT_RADIUS
 from .navgrid import path_length, point_along
-from .sim_robot import RobotLimits
 from .world import World
 
 ROLLOUT_DT = 0.1  # seconds
@@ -70,7 +71,7 @@ class Teacher:
     target_keepout: float = 1.0  # metres the rollout keeps from the target
     person_keepout: float = 0.7  # metres from other people
     clearance: float = ROBOT_RADIUS + 0.1  # metres from walls for planning
-    limits: RobotLimits = field(default_factory=RobotLimits)  # the base's velocity limits
+    limits: VelocityLimits = field(default_factory=VelocityLimits)  # the base's velocity limits
     _nav: object = None  # the scene's NavGrid while planning
 
     def plan(self, world: World) -> TeacherPlan:
@@ -145,11 +146,11 @@ class Teacher:
         lim = self.limits
         cap = self.max_speed
         if c > 1e-6:
-            cap = min(cap, lim.vx[1] / c)
+            cap = min(cap, lim.max_forward / c)
         elif c < -1e-6:
-            cap = min(cap, -lim.vx[0] / -c)
+            cap = min(cap, lim.max_backward / -c)
         if abs(s) > 1e-6:
-            cap = min(cap, lim.vy / abs(s))
+            cap = min(cap, lim.max_lateral / abs(s))
         return cap
 
     def _rollout(self, nav, path, base_len, total_len, speed, people, horizon, heading) -> np.ndarray:
@@ -167,7 +168,8 @@ class Teacher:
             tq = target + target_v * tau - here
             want = math.atan2(tq[1], tq[0])
             turn = (want - heading + math.pi) % (2 * math.pi) - math.pi
-            heading += float(np.clip(turn, -self.limits.yaw_rate * ROLLOUT_DT, self.limits.yaw_rate * ROLLOUT_DT))
+            max_turn = self.limits.max_yaw_rate * ROLLOUT_DT
+            heading += float(np.clip(turn, -max_turn, max_turn))
             ahead = point_along(path, min(sigma + 0.1, sigma_f)) - point_along(path, sigma)
             cap = self._speed_cap(ahead, heading)
             rate = float(np.clip(speed + self.catch_up * (sigma_f - sigma), 0.0, cap))
@@ -203,4 +205,4 @@ class Teacher:
     def act(self, world: World) -> tuple[TeacherPlan, tuple[float, float, float]]:
         """The plan and the command the velocity rule makes of it (the teacher baseline's action)."""
         plan = self.plan(world)
-        return plan, waypoints_to_velocity(plan.waypoints, self.waypoint_dt)
+        return plan, tuple(map(float, plan_to_velocity(plan.waypoints, self.waypoint_dt, self.limits)))
