@@ -34,8 +34,15 @@ def recipe_model(checkpoint: Path | None) -> USS:
     else:
         cfg = get_config("tiny")
         vision = VisionConfig(**{**cfg.vision.__dict__, "trainable_blocks": 0})
-        cfg = cfg.replace(vision=vision, memory_length=4, planner_init="xavier", lambda_token=1.0,
-                          petr_on_tokens=True, lambda_attn=0.5, lambda_pos=1.0)  # fmt: skip
+        cfg = cfg.replace(
+            vision=vision,
+            memory_length=4,
+            planner_init="xavier",
+            lambda_token=1.0,
+            petr_on_tokens=True,
+            lambda_attn=0.5,
+            lambda_pos=1.0,
+        )
         torch.manual_seed(0)
         model = USS(cfg)
     apply_freezing(model)
@@ -77,8 +84,10 @@ def main() -> None:
     med = {k: statistics.median(v) for k, v in times.items()}
     print(f"episodes encoded: {cache.encoded}, {per_episode:.1f} s each (one-off, includes the frame cache)")
     for mode, value in med.items():
-        print(f"step with {mode:8s}: median {value:.2f} s over {len(times[mode])} steps "
-              f"(min {min(times[mode]):.2f}, max {max(times[mode]):.2f})")  # fmt: skip
+        print(
+            f"step with {mode:8s}: median {value:.2f} s over {len(times[mode])} steps "
+            f"(min {min(times[mode]):.2f}, max {max(times[mode]):.2f})"
+        )
     print(f"cached features: {med['images'] / med['features']:.2f}x faster per step")
 
 

@@ -27,11 +27,18 @@ def cells(summary: Path) -> dict[str, dict]:
         raise ValueError(f"{summary}: expected the cells of one model, got labels {sorted(labels)}")
     return {
         f"{row['split']}_{row['prompt']}": {
-            "split": row["split"], "prompt": row["prompt"], "episodes": row["episodes"], "seeds": row["seeds"],
-            "SR": row["SR"], "SR_ci95": row["SR_ci95"], "TR": row["TR"], "CR": row["CR"], "outcomes": row["outcomes"],
+            "split": row["split"],
+            "prompt": row["prompt"],
+            "episodes": row["episodes"],
+            "seeds": row["seeds"],
+            "SR": row["SR"],
+            "SR_ci95": row["SR_ci95"],
+            "TR": row["TR"],
+            "CR": row["CR"],
+            "outcomes": row["outcomes"],
         }
         for row in rows
-    }  # fmt: skip
+    }
 
 
 def baselines_of(model: Path) -> dict[str, dict]:
@@ -48,10 +55,19 @@ def baselines_of(model: Path) -> dict[str, dict]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model", type=Path, required=True, help="uss-eval-summary JSON of the model's cells")
-    p.add_argument("--ablation", action="append", default=[], metavar="NAME=SUMMARY.json",
-                   help="an ablation's cells under NAME (repeatable)")  # fmt: skip
-    p.add_argument("--baselines-from", type=Path, default=None,
-                   help="a .onnx model file whose evaluation holds the teacher, CSRT and standing-still figures")
+    p.add_argument(
+        "--ablation",
+        action="append",
+        default=[],
+        metavar="NAME=SUMMARY.json",
+        help="an ablation's cells under NAME (repeatable)",
+    )
+    p.add_argument(
+        "--baselines-from",
+        type=Path,
+        default=None,
+        help="a .onnx model file whose evaluation holds the teacher, CSRT and standing-still figures",
+    )
     p.add_argument("--lineage", action="append", default=[], help="how the model was made, one line each")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)

@@ -47,8 +47,13 @@ def read_frames(model: USS, sampler: WindowSampler, picks: list[tuple[int, int]]
                 plans.clear(), presences.clear()
                 window_loss(model, batch)
                 plan, label = plans[-1][0, -1], batch.waypoints[0, -1, -1]  # last waypoint [2]
-                rows.append([float(torch.atan2(plan[1], plan[0])), float(torch.atan2(label[1], label[0])),
-                             *torch.sigmoid(presences[-1][0]).tolist()])  # fmt: skip
+                rows.append(
+                    [
+                        float(torch.atan2(plan[1], plan[0])),
+                        float(torch.atan2(label[1], label[0])),
+                        *torch.sigmoid(presences[-1][0]).tolist(),
+                    ]
+                )
     finally:
         hook.remove()
         del model.sparse_state
@@ -89,9 +94,11 @@ def main() -> None:
             continue
         corr = np.corrcoef(r[:, 0], r[:, 1])[0, 1] if r[:, 0].std() > 0 and r[:, 1].std() > 0 else float("nan")
         presence = ", ".join(f"{x:.2f}" for x in r[:, 2:].mean(0))
-        print(f"  target {name:<9}: {len(r):4d} frames, presence ({presence}), no view > 0.5 on "
-              f"{(r[:, 2:].max(1) <= 0.5).mean():.0%}, last bearing corr. {corr:.2f}, mean |bearing| "
-              f"{np.abs(r[:, 0]).mean():.2f} / label {np.abs(r[:, 1]).mean():.2f} rad")  # fmt: skip
+        print(
+            f"  target {name:<9}: {len(r):4d} frames, presence ({presence}), no view > 0.5 on "
+            f"{(r[:, 2:].max(1) <= 0.5).mean():.0%}, last bearing corr. {corr:.2f}, mean |bearing| "
+            f"{np.abs(r[:, 0]).mean():.2f} / label {np.abs(r[:, 1]).mean():.2f} rad"
+        )
 
 
 if __name__ == "__main__":

@@ -57,20 +57,26 @@ def same_sign(a: np.ndarray, b: np.ndarray) -> float:
 
 def report(folder: Path) -> list[str]:
     driven, teacher, seen, lengths, outcomes = load(folder)
-    lines = [f"{folder}: {len(lengths)} episodes, median {int(np.median(lengths))} steps, "
-             f"outcomes {dict(sorted(outcomes.items()))}"]  # fmt: skip
+    lines = [
+        f"{folder}: {len(lengths)} episodes, median {int(np.median(lengths))} steps, "
+        f"outcomes {dict(sorted(outcomes.items()))}"
+    ]
     lines.append("  axis      corr   mean (model / teacher)   mean |.| (model / teacher)")
     for i, axis in enumerate(AXES):
-        lines.append(f"  {axis:<9} {correlation(driven[:, i], teacher[:, i]):5.2f}   "
-                     f"{driven[:, i].mean():6.2f} / {teacher[:, i].mean():5.2f}          "
-                     f"{np.abs(driven[:, i]).mean():5.2f} / {np.abs(teacher[:, i]).mean():5.2f}")  # fmt: skip
+        lines.append(
+            f"  {axis:<9} {correlation(driven[:, i], teacher[:, i]):5.2f}   "
+            f"{driven[:, i].mean():6.2f} / {teacher[:, i].mean():5.2f}          "
+            f"{np.abs(driven[:, i]).mean():5.2f} / {np.abs(teacher[:, i]).mean():5.2f}"
+        )
     lines.append("  yaw rate by where the target is: frames, corr, mean |.| (model / teacher), same sign")
     for k, name in enumerate(SEEN):
         rows = seen == k
         if rows.any():
-            lines.append(f"    {name:<10} {int(rows.sum()):6d}  {correlation(driven[rows, 2], teacher[rows, 2]):5.2f}  "
-                         f"{np.abs(driven[rows, 2]).mean():5.2f} / {np.abs(teacher[rows, 2]).mean():5.2f}  "
-                         f"{same_sign(driven[rows, 2], teacher[rows, 2]):5.2f}")  # fmt: skip
+            lines.append(
+                f"    {name:<10} {int(rows.sum()):6d}  {correlation(driven[rows, 2], teacher[rows, 2]):5.2f}  "
+                f"{np.abs(driven[rows, 2]).mean():5.2f} / {np.abs(teacher[rows, 2]).mean():5.2f}  "
+                f"{same_sign(driven[rows, 2], teacher[rows, 2]):5.2f}"
+            )
     return lines
 
 

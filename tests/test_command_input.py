@@ -30,9 +30,16 @@ def test_last_commands_are_the_commands_sent_before_each_frame():
 
 def _batch_with_commands(b: int = 4, t: int = 6) -> WindowBatch:
     commands = torch.arange(1, b * t * 3 + 1, dtype=torch.float32).reshape(b, t, 3)  # no zero entry
-    return WindowBatch(images=None, waypoints=torch.zeros(b, t, 4, 2), visibility=torch.zeros(b, t, 3),
-                       intrinsics=torch.zeros(b, 3, 4), poses=torch.zeros(b, 3, 7),
-                       geometry_valid=torch.ones(b, dtype=torch.bool), prompt_type="box", last_command=commands)
+    return WindowBatch(
+        images=None,
+        waypoints=torch.zeros(b, t, 4, 2),
+        visibility=torch.zeros(b, t, 3),
+        intrinsics=torch.zeros(b, 3, 4),
+        poses=torch.zeros(b, 3, 7),
+        geometry_valid=torch.ones(b, dtype=torch.bool),
+        prompt_type="box",
+        last_command=commands,
+    )
 
 
 def test_command_dropout_zeroes_whole_frames_at_its_rate_and_is_a_function_of_seed_and_step():

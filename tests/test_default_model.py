@@ -18,8 +18,22 @@ SEED = 1000007  # held out: training and DAgger episodes use seeds below 1000000
 
 def _tracking_rate(tmp_path, name: str, *policy: str) -> float:
     table = tmp_path / name
-    rc = main([*policy, "--split", "stt", "--prompt", "box", "--episodes", "1", "--seed", str(SEED),
-               "--table", str(table), "--no-progress"])  # fmt: skip
+    rc = main(
+        [
+            *policy,
+            "--split",
+            "stt",
+            "--prompt",
+            "box",
+            "--episodes",
+            "1",
+            "--seed",
+            str(SEED),
+            "--table",
+            str(table),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     episode = json.loads(table.with_suffix(".json").read_text())["episodes"][0]
     return episode["following_steps"] / episode["steps"]

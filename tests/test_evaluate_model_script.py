@@ -27,9 +27,24 @@ def test_one_block_is_evaluated_pooled_and_carried_into_a_model(tmp_path):
     assert again.returncode == 0 and "from 1000007" not in again.stdout, again.stdout + again.stderr
 
     figures = tmp_path / "evaluation.json"
-    subprocess.run([sys.executable, str(SCRIPTS / "evaluation_metadata.py"), "--model", str(out / "summary.json"),
-                    "--ablation", f"memory 0={out / 'summary.json'}", "--baselines-from", str(DEFAULT_MODEL),
-                    "--lineage", "a test", "--out", str(figures)], check=True, timeout=120)  # fmt: skip
+    subprocess.run(
+        [
+            sys.executable,
+            str(SCRIPTS / "evaluation_metadata.py"),
+            "--model",
+            str(out / "summary.json"),
+            "--ablation",
+            f"memory 0={out / 'summary.json'}",
+            "--baselines-from",
+            str(DEFAULT_MODEL),
+            "--lineage",
+            "a test",
+            "--out",
+            str(figures),
+        ],
+        check=True,
+        timeout=120,
+    )
     evaluation = json.loads(figures.read_text())
     assert evaluation["model"]["stt_box"]["SR"] == cell["SR"] and evaluation["lineage"] == ["a test"]
     assert evaluation["ablations"]["memory 0"]["stt_box"]["episodes"] == 1
@@ -43,12 +58,31 @@ def test_one_block_is_evaluated_pooled_and_carried_into_a_model(tmp_path):
 
 
 def test_a_summary_of_two_models_is_refused(tmp_path):
-    rows = [{"label": label, "split": "dt", "prompt": "box", "episodes": 1, "seeds": [1, 1], "SR": 0.0,
-             "SR_ci95": [0.0, 0.8], "TR": 0.5, "CR": 0.0, "outcomes": {"lost": 1}} for label in ("a", "b")]  # fmt: skip
+    rows = [
+        {
+            "label": label,
+            "split": "dt",
+            "prompt": "box",
+            "episodes": 1,
+            "seeds": [1, 1],
+            "SR": 0.0,
+            "SR_ci95": [0.0, 0.8],
+            "TR": 0.5,
+            "CR": 0.0,
+            "outcomes": {"lost": 1},
+        }
+        for label in ("a", "b")
+    ]
     summary = tmp_path / "summary.json"
     summary.write_text(json.dumps(rows))
-    command = [sys.executable, str(SCRIPTS / "evaluation_metadata.py"), "--model", str(summary), "--out",
-               str(tmp_path / "ev.json")]  # fmt: skip
+    command = [
+        sys.executable,
+        str(SCRIPTS / "evaluation_metadata.py"),
+        "--model",
+        str(summary),
+        "--out",
+        str(tmp_path / "ev.json"),
+    ]
     done = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "expected the cells of one model" in done.stderr
     assert not (tmp_path / "ev.json").exists()

@@ -106,15 +106,25 @@ def run_session(run, cfg: mc.USSConfig, prompt: str, frames: list[np.ndarray]) -
     prompt_tokens, prompt_mask = np.zeros((1, l, c), np.float32), np.zeros((1, l), bool)
 
     def step(images: np.ndarray) -> dict[str, np.ndarray]:
-        out = run("", {"images": images, "prompt_tokens": prompt_tokens, "prompt_mask": prompt_mask,
-                       **memory.inputs(), **geometry})
+        out = run(
+            "",
+            {
+                "images": images,
+                "prompt_tokens": prompt_tokens,
+                "prompt_mask": prompt_mask,
+                **memory.inputs(),
+                **geometry,
+            },
+        )
         return out
 
     if prompt == "text":
         tokenizer = ClipTokenizer(context_length=cfg.text.context_length)
         tp = tokenizer.prompt("follow the woman in the red shirt", cfg.max_text_nouns)
-        out = run(".text", {"token_ids": tp.token_ids[None], "noun_index": tp.noun_index[None],
-                            "noun_mask": tp.noun_mask[None]})
+        out = run(
+            ".text",
+            {"token_ids": tp.token_ids[None], "noun_index": tp.noun_index[None], "noun_mask": tp.noun_mask[None]},
+        )
         prompt_tokens, prompt_mask = out["prompt_tokens"], out["prompt_mask"]
     else:
         first = step(frames[0])["frame_tokens"][:, 0]  # [1, p, c] of the prompted view
@@ -124,9 +134,15 @@ def run_session(run, cfg: mc.USSConfig, prompt: str, frames: list[np.ndarray]) -
         point_box = np.array([0.45 * hw - half, 0.5 * hw - half, 0.45 * hw + half, 0.5 * hw + half], np.float32)
         mask = np.zeros((1, 1, hw, hw), np.float32)
         mask[..., int(0.2 * hw) : int(0.9 * hw), int(0.3 * hw) : int(0.6 * hw)] = 1.0
-        out = run(".prompt", {"box_roi": spatial_roi(cfg, first[0], box, cfg.box_roi),
-                              "point_roi": spatial_roi(cfg, first[0], point_box, cfg.point_roi),
-                              "mask": mask, "frame_tokens": first})
+        out = run(
+            ".prompt",
+            {
+                "box_roi": spatial_roi(cfg, first[0], box, cfg.box_roi),
+                "point_roi": spatial_roi(cfg, first[0], point_box, cfg.point_roi),
+                "mask": mask,
+                "frame_tokens": first,
+            },
+        )
         if prompt in ("box", "point"):
             tokens = out[f"{prompt}_tokens"]
             prompt_tokens[:, : tokens.shape[1]] = tokens
@@ -150,8 +166,9 @@ def make_frames(cfg: mc.USSConfig, steps: int) -> list[np.ndarray]:
 def assert_step_close(got: dict[str, np.ndarray], want: dict[str, np.ndarray], step: int) -> None:
     for name in ("waypoints", "presence_logits"):
         scale = max(float(np.abs(want[name]).max()), 1e-3)
-        np.testing.assert_allclose(got[name], want[name], rtol=1e-4, atol=1e-4 * scale,
-                                   err_msg=f"{name} at step {step}")
+        np.testing.assert_allclose(
+            got[name], want[name], rtol=1e-4, atol=1e-4 * scale, err_msg=f"{name} at step {step}"
+        )
 
 
 @pytest.mark.parametrize("prompt", mc.PROMPT_TYPES)
@@ -244,8 +261,17 @@ def test_cli_labels_untrained_weights_loudly(tmp_path: Path, capsys: pytest.Capt
     provenance = read_metadata(tmp_path / "m.onnx")["provenance"]
     assert provenance["trained"] is False and provenance["evaluation"] == {"dt_box": {"SR": 0.0, "episodes": 10}}
     with pytest.raises(SystemExit):
-        main(["--config", "tiny", "--no-verify", "--evaluation", str(tmp_path / "nope.json"), "--out",
-              str(tmp_path / "y.onnx")])  # fmt: skip
+        main(
+            [
+                "--config",
+                "tiny",
+                "--no-verify",
+                "--evaluation",
+                str(tmp_path / "nope.json"),
+                "--out",
+                str(tmp_path / "y.onnx"),
+            ]
+        )
     assert "--evaluation: expected a readable JSON file" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["--config", "tinyy", "--out", str(tmp_path / "x.onnx")])

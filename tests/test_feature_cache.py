@@ -18,17 +18,47 @@ from uss_serve import model_config as mc
 CFG = mc.get_config("tiny").replace(
     vision=mc.VisionConfig(image_size=64, patch_size=16, width=64, layers=2, heads=2, trainable_blocks=0),
     text=mc.TextConfig(width=32, layers=1, heads=2, output_dim=32),
-    dim=64, prompt_dim=64, num_queries=4, memory_length=2, memory_heads=2, fusion_heads=2, decoder_heads=2,
-    wm_heads=2, wm_ffn=128, depth_bins=8, mask_channels=4, point_box_px=20.0, lambda_token=1.0, lambda_attn=0.5,
-    lambda_pos=1.0, petr_on_tokens=True,
-)  # fmt: skip
+    dim=64,
+    prompt_dim=64,
+    num_queries=4,
+    memory_length=2,
+    memory_heads=2,
+    fusion_heads=2,
+    decoder_heads=2,
+    wm_heads=2,
+    wm_ffn=128,
+    depth_bins=8,
+    mask_channels=4,
+    point_box_px=20.0,
+    lambda_token=1.0,
+    lambda_attn=0.5,
+    lambda_pos=1.0,
+    petr_on_tokens=True,
+)
 
 
 @pytest.fixture(scope="module")
 def sim_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("sim")
-    assert sim_data_main(["--out", str(root), "--split", "dt", "--episodes", "2", "--seed", "5",
-                          "--max-steps", "12", "--image-size", "64"]) == 0  # fmt: skip
+    assert (
+        sim_data_main(
+            [
+                "--out",
+                str(root),
+                "--split",
+                "dt",
+                "--episodes",
+                "2",
+                "--seed",
+                "5",
+                "--max-steps",
+                "12",
+                "--image-size",
+                "64",
+            ]
+        )
+        == 0
+    )
     return root
 
 

@@ -101,8 +101,7 @@ def test_total_is_the_weighted_sum_and_terms_are_returned() -> None:
     assert terms.presence.item() == pytest.approx(math.log(2))
     assert terms.world_model.item() == pytest.approx(l_wm, rel=1e-5)
     assert terms.total.item() == pytest.approx(1.0 + 0.05 * math.log(2) + 0.2 * l_wm, rel=1e-6)
-    assert set(terms.as_floats()) == {"total", "waypoint", "presence", "world_model", "token", "attention",
-                                      "position"}
+    assert set(terms.as_floats()) == {"total", "waypoint", "presence", "world_model", "token", "attention", "position"}
     assert terms.token.item() == 0.0  # the paper's objective: no auxiliary term
     no_wm = uss_loss(*wp, *pres, None, None, lambda_pres=0.05, lambda_wm=0.2, beta=1.0)
     assert no_wm.world_model.item() == 0.0
@@ -117,8 +116,17 @@ def test_mismatched_shapes_name_the_term() -> None:
     with pytest.raises(ValueError, match="world model state"):
         world_model_loss(torch.zeros(1, 30, 8), torch.zeros(1, 20, 8), 1.0)
     with pytest.raises(ValueError, match="wm_pred, wm_target"):
-        uss_loss(torch.zeros(1, 2, 2), torch.zeros(1, 2, 2), torch.zeros(1, 3), torch.zeros(1, 3),
-                 torch.zeros(1, 2, 4), None, 0.05, 0.2, 1.0)  # fmt: skip
+        uss_loss(
+            torch.zeros(1, 2, 2),
+            torch.zeros(1, 2, 2),
+            torch.zeros(1, 3),
+            torch.zeros(1, 3),
+            torch.zeros(1, 2, 4),
+            None,
+            0.05,
+            0.2,
+            1.0,
+        )
 
 
 def test_token_term_is_soft_bce_and_joins_the_total_with_its_weight() -> None:
@@ -166,8 +174,9 @@ def test_position_term_counts_only_samples_that_see_the_target() -> None:
     assert target_position_loss(pred, target, torch.zeros(3, dtype=torch.bool), beta=1.0).item() == 0.0
     wp, pres = (torch.zeros(3, 2, 2), torch.ones(3, 2, 2)), torch.zeros(3, 2)
     visible = torch.tensor([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
-    terms = uss_loss(*wp, pres, visible, None, None, 0.05, 0.2, 1.0, position=pred, position_target=target,
-                     lambda_pos=2.0)  # fmt: skip
+    terms = uss_loss(
+        *wp, pres, visible, None, None, 0.05, 0.2, 1.0, position=pred, position_target=target, lambda_pos=2.0
+    )
     assert terms.position.item() == pytest.approx(want)
     assert terms.total.item() == pytest.approx(1.0 + 0.05 * math.log(2) + 2.0 * want, rel=1e-6)
     with pytest.raises(ValueError, match="position, position_target"):

@@ -27,7 +27,6 @@ GRAPHS = {
 ONNX_REL_TOL = 1e-4  # max |ort - eager| <= 1e-4 * max |eager|, per output
 
 
-
 def build(cfg: mc.USSConfig = CFG, seed: int = 0) -> USS:
     torch.manual_seed(seed)
     return USS(cfg).eval()
@@ -206,11 +205,12 @@ def test_each_prompt_type_steers_the_plan_differently(model: USS) -> None:
         text_tokens, text_mask = model.encode_text(**tensors(mc.example_text_inputs(cfg)))
         box_tokens, point_tokens, anchor = model.encode_spatial(
             roi_align_tokens(first, box, cfg.box_roi, cfg),
-            roi_align_tokens(first, point_pseudo_box(torch.tensor([[0.45 * hw, 0.5 * hw]]), cfg.point_box_px),
-                             cfg.point_roi, cfg),
+            roi_align_tokens(
+                first, point_pseudo_box(torch.tensor([[0.45 * hw, 0.5 * hw]]), cfg.point_box_px), cfg.point_roi, cfg
+            ),
             mask,
             first,
-        )  # fmt: skip
+        )
     prompts = {
         "text": (text_tokens, text_mask),
         "box": pad_prompt(box_tokens, cfg.prompt_length),

@@ -16,10 +16,30 @@ SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "presence_by_view.py"
 def test_presence_and_bearing_per_camera(tmp_path):
     data, ckpt = tmp_path / "data", tmp_path / "uss.pt"
     assert sim_data(["--out", str(data), "--split", "stt", "--episodes", "2", "--seed", "1", "--max-steps", "12"]) == 0
-    assert train(["--data", str(data), "--out", str(ckpt), "--steps", "2", "--memory-length", "2", "--loss-steps",
-                  "2", "--no-progress"]) == 0  # fmt: skip
-    done = subprocess.run([sys.executable, str(SCRIPT), "--checkpoint", str(ckpt), "--data", str(data),
-                           "--per-episode", "4"], capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert (
+        train(
+            [
+                "--data",
+                str(data),
+                "--out",
+                str(ckpt),
+                "--steps",
+                "2",
+                "--memory-length",
+                "2",
+                "--loss-steps",
+                "2",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    done = subprocess.run(
+        [sys.executable, str(SCRIPT), "--checkpoint", str(ckpt), "--data", str(data), "--per-episode", "4"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
     front = next(line for line in done.stdout.splitlines() if "target front" in line)
     frames = int(re.search(r"(\d+) frames", front).group(1))

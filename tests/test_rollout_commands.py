@@ -19,16 +19,22 @@ def _episode(path: Path, outcome: str, rng: np.random.Generator, t: int = 30) ->
     visibility[10:20, 1] = True  # a side camera only: the model does not turn at all
     driven[10:20, 2] = 0.0
     meta = {"outcome": {"outcome": outcome, "steps": t}}
-    np.savez(path, commands=driven.astype(np.float32), teacher_commands=teacher.astype(np.float32),
-             visibility=visibility, meta=np.array(json.dumps(meta)))  # fmt: skip
+    np.savez(
+        path,
+        commands=driven.astype(np.float32),
+        teacher_commands=teacher.astype(np.float32),
+        visibility=visibility,
+        meta=np.array(json.dumps(meta)),
+    )
 
 
 def test_axes_and_visibility_split(tmp_path):
     rng = np.random.default_rng(0)
     for i, outcome in enumerate(("lost", "success", "lost")):
         _episode(tmp_path / f"dt_{i:06d}.npz", outcome, rng)
-    done = subprocess.run([sys.executable, str(SCRIPT), str(tmp_path)], capture_output=True, text=True,
-                          timeout=120, check=True)  # fmt: skip
+    done = subprocess.run(
+        [sys.executable, str(SCRIPT), str(tmp_path)], capture_output=True, text=True, timeout=120, check=True
+    )
     lines = done.stdout.splitlines()
     assert "3 episodes, median 30 steps, outcomes {'lost': 2, 'success': 1}" in lines[0]
     rows = {line.split()[0]: line.split() for line in lines[2:4]}

@@ -47,9 +47,11 @@ def _run(srv: ServerProcess, sessions: int, views: int) -> tuple[float, list[flo
 def _report(name: str, wall: float, lat: list[float], timings: list[dict], sessions: int) -> None:
     med = {k: float(np.median([t[k] for t in timings])) for k in P.TIMING_FIELDS}
     p50, p90, p99 = np.percentile(lat, [50, 90, 99])
-    print(f"\n{name}: {sessions * STEPS / wall:.1f} steps/s over {sessions} session(s); client round trip "
-          f"p50 {p50:.1f} p90 {p90:.1f} p99 {p99:.1f} ms; server medians "
-          + ", ".join(f"{k} {v:.2f}" for k, v in med.items()))
+    print(
+        f"\n{name}: {sessions * STEPS / wall:.1f} steps/s over {sessions} session(s); client round trip "
+        f"p50 {p50:.1f} p90 {p90:.1f} p99 {p99:.1f} ms; server medians "
+        + ", ".join(f"{k} {v:.2f}" for k, v in med.items())
+    )
 
 
 def test_step_latency_and_batching():

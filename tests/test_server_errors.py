@@ -255,8 +255,16 @@ def test_token_auth():
 
 def test_token_from_the_environment_is_enforced_and_never_printed():
     token = "env-token-1234"
-    assert token not in subprocess.run([*_cmd(), "--help"], capture_output=True, text=True, timeout=120,
-                                       env={**os.environ, "USS_SERVE_TOKEN": token}).stdout
+    assert (
+        token
+        not in subprocess.run(
+            [*_cmd(), "--help"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            env={**os.environ, "USS_SERVE_TOKEN": token},
+        ).stdout
+    )
     with ServerProcess(env={"USS_SERVE_TOKEN": token}) as srv, httpx.Client(base_url=srv.http, timeout=60) as client:
         assert token not in "\n".join(srv.lines)
         assert client.get(P.HTTP_MODEL).status_code == 401

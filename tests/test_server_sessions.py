@@ -292,7 +292,17 @@ def _strings(value):
 def test_provenance_for_clients_keeps_file_names_only():
     from uss_serve.sessions import _public
 
-    got = _public({"source": "/home/me/runs/uss.pt", "recipe": {"data": ["/work/runs/data", "C:\\runs\\dagger"]},
-                   "evaluation": {"how": "SR/TR/CR through uss-serve", "lineage": ["~/p1/uss.pt"]}, "seed": 0})
-    assert got == {"source": "uss.pt", "recipe": {"data": ["data", "dagger"]},
-                   "evaluation": {"how": "SR/TR/CR through uss-serve", "lineage": ["uss.pt"]}, "seed": 0}
+    got = _public(
+        {
+            "source": "/home/me/runs/uss.pt",
+            "recipe": {"data": ["/work/runs/data", "C:\\runs\\dagger"]},
+            "evaluation": {"how": "SR/TR/CR through uss-serve", "lineage": ["~/p1/uss.pt"]},
+            "seed": 0,
+        }
+    )
+    assert got == {
+        "source": "uss.pt",
+        "recipe": {"data": ["data", "dagger"]},
+        "evaluation": {"how": "SR/TR/CR through uss-serve", "lineage": ["uss.pt"]},
+        "seed": 0,
+    }

@@ -61,8 +61,10 @@ def test_https_and_wss_work_with_the_certificate(tls_server) -> None:
     # The WebSocket upgrade over TLS, by hand on a socket with a deadline (websockets' sync client could wait
     # forever on its reader thread when a TLS handshake failed): 101, then the server's binary metadata frame.
     key = base64.b64encode(os.urandom(16)).decode()
-    upgrade = (f"GET {P.WS_PATH} HTTP/1.1\r\nHost: {server.host}:{server.port}\r\nUpgrade: websocket\r\n"
-               f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n")
+    upgrade = (
+        f"GET {P.WS_PATH} HTTP/1.1\r\nHost: {server.host}:{server.port}\r\nUpgrade: websocket\r\n"
+        f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n"
+    )
     with socket.create_connection((server.host, server.port), timeout=30) as raw:
         with context.wrap_socket(raw, server_hostname=server.host) as tls:
             tls.sendall(upgrade.encode())

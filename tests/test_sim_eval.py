@@ -10,8 +10,27 @@ from uss_sim.eval_cli import main
 
 def test_still_baseline_writes_table_and_video(tmp_path, capsys):
     table, video = tmp_path / "still", tmp_path / "still.gif"
-    rc = main(["--policy", "still", "--split", "stt", "--prompt", "box", "--episodes", "2", "--seed", "3",
-               "--max-steps", "12", "--table", str(table), "--video", str(video), "--no-progress"])
+    rc = main(
+        [
+            "--policy",
+            "still",
+            "--split",
+            "stt",
+            "--prompt",
+            "box",
+            "--episodes",
+            "2",
+            "--seed",
+            "3",
+            "--max-steps",
+            "12",
+            "--table",
+            str(table),
+            "--video",
+            str(video),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     out = capsys.readouterr().out
     assert "SR " in out and "| stt | box | still | 2 |" in out
@@ -22,8 +41,23 @@ def test_still_baseline_writes_table_and_video(tmp_path, capsys):
 
 
 def test_csrt_baseline_runs_on_a_box(tmp_path):
-    rc = main(["--policy", "csrt", "--split", "dt", "--prompt", "box", "--episodes", "1", "--max-steps", "10",
-               "--table", str(tmp_path / "csrt"), "--no-progress"])
+    rc = main(
+        [
+            "--policy",
+            "csrt",
+            "--split",
+            "dt",
+            "--prompt",
+            "box",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "10",
+            "--table",
+            str(tmp_path / "csrt"),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     assert json.loads((tmp_path / "csrt.json").read_text())["episodes"][0]["steps"] <= 10
 
@@ -31,8 +65,24 @@ def test_csrt_baseline_runs_on_a_box(tmp_path):
 def test_compare_teacher_measures_commands_against_the_teachers(tmp_path, capsys):
     """The teacher agrees with itself exactly; standing still differs by the teacher's own mean speed."""
     for policy in ("teacher", "still"):
-        rc = main(["--policy", policy, "--split", "stt", "--prompt", "text", "--episodes", "1", "--max-steps", "15",
-                   "--table", str(tmp_path / policy), "--compare-teacher", "--no-progress"])  # fmt: skip
+        rc = main(
+            [
+                "--policy",
+                policy,
+                "--split",
+                "stt",
+                "--prompt",
+                "text",
+                "--episodes",
+                "1",
+                "--max-steps",
+                "15",
+                "--table",
+                str(tmp_path / policy),
+                "--compare-teacher",
+                "--no-progress",
+            ]
+        )
         assert rc == 0
     assert "Commands against the teacher's" in capsys.readouterr().out
     same = json.loads((tmp_path / "teacher.json").read_text())["teacher_agreement"]
@@ -64,9 +114,25 @@ def test_bad_arguments_are_refused(capsys):
 
 
 def test_a_degraded_teacher_is_labelled_as_such_in_its_report(tmp_path):
-    rc = main(["--policy", "teacher", "--teacher-sees", "cameras", "--teacher-aim-scale", "0.33", "--split", "dt",
-               "--episodes", "1", "--max-steps", "10", "--table", str(tmp_path / "t_0.33"),
-               "--no-progress"])  # fmt: skip
+    rc = main(
+        [
+            "--policy",
+            "teacher",
+            "--teacher-sees",
+            "cameras",
+            "--teacher-aim-scale",
+            "0.33",
+            "--split",
+            "dt",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "10",
+            "--table",
+            str(tmp_path / "t_0.33"),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     report = tmp_path / "t_0.33.json"  # the dot in the name stays: no suffix is cut off
     assert json.loads(report.read_text())["policy"] == "teacher (sees cameras, aim x0.33)"
@@ -75,9 +141,25 @@ def test_a_degraded_teacher_is_labelled_as_such_in_its_report(tmp_path):
 
 def test_closed_loop_through_a_real_server(tmp_path, capsys):
     with ServerProcess() as server:
-        rc = main(["--server", f"ws://{server.host}:{server.port}", "--split", "dt", "--prompt", "point",
-                   "--episodes", "1", "--max-steps", "6", "--table", str(tmp_path / "srv"),
-                   "--video", str(tmp_path / "srv.mp4"), "--no-progress"])
+        rc = main(
+            [
+                "--server",
+                f"ws://{server.host}:{server.port}",
+                "--split",
+                "dt",
+                "--prompt",
+                "point",
+                "--episodes",
+                "1",
+                "--max-steps",
+                "6",
+                "--table",
+                str(tmp_path / "srv"),
+                "--video",
+                str(tmp_path / "srv.mp4"),
+                "--no-progress",
+            ]
+        )
     assert rc == 0, capsys.readouterr().err
     report = json.loads((tmp_path / "srv.json").read_text())
     assert report["policy"] == "server" and report["episodes"][0]["steps"] >= 1

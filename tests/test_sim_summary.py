@@ -11,16 +11,23 @@ from uss_sim.summary import main, pool
 
 
 def _report(path, policy, split, prompt, episodes):
-    results = [EpisodeResult(outcome, outcome == "success", outcome == "collision", steps, following, seed, split)
-               for seed, outcome, steps, following in episodes]  # fmt: skip
+    results = [
+        EpisodeResult(outcome, outcome == "success", outcome == "collision", steps, following, seed, split)
+        for seed, outcome, steps, following in episodes
+    ]
     EvalReport(results, aggregate(results), policy, split, prompt, 3).write(path)
     return path.with_suffix(".json")
 
 
 @pytest.fixture()
 def reports(tmp_path):
-    a = _report(tmp_path / "m_dt_box_0", "server", "dt", "box",
-                [(0, "success", 100, 90), (1, "lost", 50, 10), (2, "collision", 50, 40)])  # fmt: skip
+    a = _report(
+        tmp_path / "m_dt_box_0",
+        "server",
+        "dt",
+        "box",
+        [(0, "success", 100, 90), (1, "lost", 50, 10), (2, "collision", 50, 40)],
+    )
     b = _report(tmp_path / "m_dt_box_10", "server", "dt", "box", [(10, "success", 200, 200), (11, "lost", 100, 0)])
     c = _report(tmp_path / "csrt_dt", "csrt", "dt", "box", [(0, "lost", 100, 30)])
     return a, b, c
@@ -56,8 +63,18 @@ def test_the_same_episode_twice_and_bad_files_are_refused(reports, tmp_path, cap
     bad.write_text('{"policy": "server"}')
     assert main([str(bad)]) == 2
     assert "not a uss-eval JSON report (lacks split, prompt, episodes)" in capsys.readouterr().err
-    bad.write_text(json.dumps({"policy": "still", "split": "dt", "prompt": "box", "episodes": [
-        {"outcome": "lost", "success": False, "collided": False, "steps": 5, "following_steps": 0}]}))
+    bad.write_text(
+        json.dumps(
+            {
+                "policy": "still",
+                "split": "dt",
+                "prompt": "box",
+                "episodes": [
+                    {"outcome": "lost", "success": False, "collided": False, "steps": 5, "following_steps": 0}
+                ],
+            }
+        )
+    )
     assert main([str(bad)]) == 2
     assert "an episode without its seed" in capsys.readouterr().err
     bad.write_text(json.dumps({"policy": "still", "split": "dt", "prompt": "box", "episodes": [{"outcome": "lost"}]}))

@@ -1,7 +1,6 @@
 """The teacher tracker: near-perfect on STT, labels that are motions the robot can make, and the dataset
 writer's episodes read back as documented in sim/README.md."""
 
-
 import numpy as np
 import pytest
 from uss_sim import SimRobot, aggregate

@@ -25,8 +25,12 @@ STEPS = 14  # frames per test episode (the episode cap)
 @pytest.fixture(scope="module")
 def sim_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("sim")
-    assert sim_data_main(["--out", str(root), "--split", "dt", "--episodes", "2", "--seed", "3",
-                          "--max-steps", str(STEPS)]) == 0  # fmt: skip
+    assert (
+        sim_data_main(
+            ["--out", str(root), "--split", "dt", "--episodes", "2", "--seed", "3", "--max-steps", str(STEPS)]
+        )
+        == 0
+    )
     return root
 
 
@@ -110,14 +114,33 @@ def test_sampling_is_a_function_of_seed_and_step(store):
 
 
 def test_batch_of_unequal_windows_keeps_the_prompt_frame():
-    short = {"images": torch.zeros(3, 1), "waypoints": torch.zeros(3, 1), "visibility": torch.zeros(3, 1),
-             "box": torch.zeros(4), "intrinsics": torch.zeros(3, 4), "poses": torch.zeros(3, 7), "context_frames": 1}
-    long = {"images": torch.arange(5.0)[:, None], "waypoints": torch.zeros(5, 1), "visibility": torch.zeros(5, 1),
-            "box": torch.zeros(4), "intrinsics": torch.zeros(3, 4), "poses": torch.zeros(3, 7), "context_frames": 3}
+    short = {
+        "images": torch.zeros(3, 1),
+        "waypoints": torch.zeros(3, 1),
+        "visibility": torch.zeros(3, 1),
+        "box": torch.zeros(4),
+        "intrinsics": torch.zeros(3, 4),
+        "poses": torch.zeros(3, 7),
+        "context_frames": 1,
+    }
+    long = {
+        "images": torch.arange(5.0)[:, None],
+        "waypoints": torch.zeros(5, 1),
+        "visibility": torch.zeros(5, 1),
+        "box": torch.zeros(4),
+        "intrinsics": torch.zeros(3, 4),
+        "poses": torch.zeros(3, 7),
+        "context_frames": 3,
+    }
     batch = D.collate([short, long], "box")
     assert batch.images[1, :, 0].tolist() == [0.0, 3.0, 4.0] and batch.context_frames == 1
-    no_context = {**short, "images": torch.zeros(2, 1), "waypoints": torch.zeros(2, 1), "visibility": torch.zeros(2, 1),
-                  "context_frames": 0}  # fmt: skip
+    no_context = {
+        **short,
+        "images": torch.zeros(2, 1),
+        "waypoints": torch.zeros(2, 1),
+        "visibility": torch.zeros(2, 1),
+        "context_frames": 0,
+    }
     with pytest.raises(ValueError, match="collate: a window without context"):
         D.collate([no_context, long], "box")
 

@@ -16,9 +16,22 @@ from server_harness import free_port
 from uss_export.checkpoints import load_training_checkpoint
 
 SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "train_default.sh"
-SMALL = {"STT_EPISODES": "1", "DT_EPISODES": "2", "AT_EPISODES": "0", "MAX_STEPS": "12", "VISION_STEPS": "1",
-         "BASE_STEPS": "2", "BASE_WARMUP": "1", "DAGGER_DT": "1", "DAGGER_STT": "0", "DAGGER_AT": "0",
-         "FINAL_STEPS": "2", "FINAL_WARMUP": "1", "THREADS": "1", "PROGRESS": "--no-progress"}  # fmt: skip
+SMALL = {
+    "STT_EPISODES": "1",
+    "DT_EPISODES": "2",
+    "AT_EPISODES": "0",
+    "MAX_STEPS": "12",
+    "VISION_STEPS": "1",
+    "BASE_STEPS": "2",
+    "BASE_WARMUP": "1",
+    "DAGGER_DT": "1",
+    "DAGGER_STT": "0",
+    "DAGGER_AT": "0",
+    "FINAL_STEPS": "2",
+    "FINAL_WARMUP": "1",
+    "THREADS": "1",
+    "PROGRESS": "--no-progress",
+}
 STAGES = ["data_stt", "data_dt", "vision", "base", "base_export", "dagger", "final", "export"]
 
 
@@ -40,8 +53,9 @@ def test_the_recipe_runs_every_stage_and_resumes(tmp_path):
     assert final.meta["init"] == "uss.pt" and final.meta["trained_on"]["folders"] == ["data", "dagger"]
     assert final.meta["vision_checkpoint"] is None and final.config.vision.trainable_blocks == 0
     assert (out / "dagger" / "index_dt.json").is_file()
-    metadata = {p.key: p.value for p in onnx.load(out / "export" / "uss-tiny.onnx", load_external_data=False)
-                .metadata_props}  # fmt: skip
+    metadata = {
+        p.key: p.value for p in onnx.load(out / "export" / "uss-tiny.onnx", load_external_data=False).metadata_props
+    }
     assert metadata, "the exported model carries its metadata"
     assert list((out / "cache").glob("*.features-*.npy")), "the frozen encoder's features were cached"
 
@@ -62,9 +76,19 @@ def test_turn_away_data_and_presence_weights_enter_both_training_stages(tmp_path
     """TURN_AWAY=P records a second, perturbed data set before the encoder and both training stages draw it;
     LAMBDA_PRES and PRESENCE_POS_WEIGHT reach both stages' objective."""
     out = tmp_path / "recipe"
-    env = {**os.environ, **SMALL, "PORT": str(free_port()), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-           "TURN_AWAY": "0.2", "TURN_AWAY_STT": "0", "TURN_AWAY_DT": "1", "TURN_AWAY_AT": "0", "UNTIL": "final",
-           "LAMBDA_PRES": "1.5", "PRESENCE_POS_WEIGHT": "4"}
+    env = {
+        **os.environ,
+        **SMALL,
+        "PORT": str(free_port()),
+        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+        "TURN_AWAY": "0.2",
+        "TURN_AWAY_STT": "0",
+        "TURN_AWAY_DT": "1",
+        "TURN_AWAY_AT": "0",
+        "UNTIL": "final",
+        "LAMBDA_PRES": "1.5",
+        "PRESENCE_POS_WEIGHT": "4",
+    }
     done = subprocess.run(["bash", str(SCRIPT), str(out)], env=env, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     names = [line.split("\t")[0] for line in (out / "timings.tsv").read_text().splitlines()]

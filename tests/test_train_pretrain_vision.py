@@ -18,15 +18,18 @@ from uss_serve import model_config as mc
 @pytest.fixture(scope="module")
 def stt_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("stt")
-    assert sim_data_main(["--out", str(root), "--split", "stt", "--episodes", "1", "--seed", "2",
-                          "--max-steps", "6"]) == 0  # fmt: skip
+    assert (
+        sim_data_main(["--out", str(root), "--split", "stt", "--episodes", "1", "--seed", "2", "--max-steps", "6"]) == 0
+    )
     return root
 
 
 def test_checkpoint_loads_through_the_pe_loader_and_moved_the_encoder(stt_data, tmp_path):
     out = tmp_path / "vision.pt"
-    assert pretrain_main(["--data", str(stt_data), "--out", str(out), "--steps", "2", "--frames", "2",
-                          "--no-progress"]) == 0  # fmt: skip
+    assert (
+        pretrain_main(["--data", str(stt_data), "--out", str(out), "--steps", "2", "--frames", "2", "--no-progress"])
+        == 0
+    )
     saved = torch.load(out, weights_only=True)
     assert all(k.startswith("visual.") for k in saved["state_dict"])
     meta = json.loads(saved["uss_meta"])
@@ -40,8 +43,10 @@ def test_checkpoint_loads_through_the_pe_loader_and_moved_the_encoder(stt_data, 
     assert out.with_suffix(".history.jsonl").is_file() and out.with_suffix(".curves.png").stat().st_size > 0
     # Same seed, same data: the same encoder.
     again = tmp_path / "again.pt"
-    assert pretrain_main(["--data", str(stt_data), "--out", str(again), "--steps", "2", "--frames", "2",
-                          "--no-progress"]) == 0  # fmt: skip
+    assert (
+        pretrain_main(["--data", str(stt_data), "--out", str(again), "--steps", "2", "--frames", "2", "--no-progress"])
+        == 0
+    )
     torch.testing.assert_close(torch.load(again, weights_only=True)["state_dict"], saved["state_dict"], rtol=0, atol=0)
 
 

@@ -39,7 +39,6 @@ SMALL = mc.get_config("tiny").replace(
 WINDOW = 3
 
 
-
 def build(cfg: mc.USSConfig = SMALL) -> USS:
     torch.manual_seed(0)
     model = USS(cfg)
@@ -110,9 +109,15 @@ def test_param_groups_split_backbone_lr_and_weight_decay() -> None:
     assert f"{last}.attn.in_proj_weight" in groups["backbone/decay"]["param_names"]
     assert f"{last}.ln_1.weight" in groups["backbone/no_decay"]["param_names"]
     planner_no_decay = set(groups["planner/no_decay"]["param_names"])
-    for expected in ("representation.fusion.queries", "representation.memory.anchor_embed",
-                     "representation.decoder.presence_query", "prompts.box.grid_embed", "prompts.type_embed.text",
-                     "representation.proj.bias", "waypoint_head.norm.weight"):  # fmt: skip
+    for expected in (
+        "representation.fusion.queries",
+        "representation.memory.anchor_embed",
+        "representation.decoder.presence_query",
+        "prompts.box.grid_embed",
+        "prompts.type_embed.text",
+        "representation.proj.bias",
+        "waypoint_head.norm.weight",
+    ):
         assert expected in planner_no_decay, expected
     assert "representation.proj.weight" in groups["planner/decay"]["param_names"]
     assert all(p.ndim >= 2 for g in groups.values() if g["name"].endswith("/decay") for p in g["params"])
@@ -196,8 +201,12 @@ def test_each_prompt_type_trains_its_own_encoder(prompt_type: str) -> None:
     model = build()
     terms = tr.window_loss(model, make_batch(SMALL, prompt_type))
     terms.total.backward()
-    encoder = {"text": model.prompts.text, "box": model.prompts.box, "point": model.prompts.point,
-               "mask": model.prompts.mask}  # fmt: skip
+    encoder = {
+        "text": model.prompts.text,
+        "box": model.prompts.box,
+        "point": model.prompts.point,
+        "mask": model.prompts.mask,
+    }
     for kind, module in encoder.items():
         got_grad = any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
         assert got_grad == (kind == prompt_type), kind

@@ -47,11 +47,13 @@ class VelocityLimits:
 
     def clamp(self, vx: float, vy: float, yaw_rate: float) -> tuple[np.ndarray, bool]:
         """A command saturated per axis as a base with these speed limits executes it, and whether it was."""
-        cmd = np.array([
-            np.clip(vx, -self.max_backward, self.max_forward),
-            np.clip(vy, -self.max_lateral, self.max_lateral),
-            np.clip(yaw_rate, -self.max_yaw_rate, self.max_yaw_rate),
-        ])
+        cmd = np.array(
+            [
+                np.clip(vx, -self.max_backward, self.max_forward),
+                np.clip(vy, -self.max_lateral, self.max_lateral),
+                np.clip(yaw_rate, -self.max_yaw_rate, self.max_yaw_rate),
+            ]
+        )
         return cmd, bool(np.any(cmd != np.array([vx, vy, yaw_rate])))
 
 

@@ -25,8 +25,9 @@ def moving_average(values: np.ndarray, window: int) -> np.ndarray:
     return (cumulative[idx] - cumulative[start]) / (idx - start)
 
 
-def plot_curves(history: list[dict], path: str | os.PathLike, title: str = "",
-                terms: tuple[str, ...] | None = None) -> Path:  # fmt: skip
+def plot_curves(
+    history: list[dict], path: str | os.PathLike, title: str = "", terms: tuple[str, ...] | None = None
+) -> Path:
     """Write `history` (one dict per step: "step" and the terms) as a PNG, one panel per term; returns the
     path. terms None = uss-train's TERMS (the auxiliary ones only when logged and not all zero)."""
     if not history:

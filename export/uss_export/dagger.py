@@ -44,8 +44,9 @@ def rollout_episode(robot, policy, seed: int, split: str, prompt: str, beta: flo
         return np.asarray(action.command)
 
     try:
-        episode = record_episode(robot, seed, split, teacher=teacher, drive=drive,
-                                 start=lambda: policy.start(robot, prompt))  # fmt: skip
+        episode = record_episode(
+            robot, seed, split, teacher=teacher, drive=drive, start=lambda: policy.start(robot, prompt)
+        )
     finally:
         policy.close()
     meta = json.loads(str(episode["meta"]))
@@ -54,8 +55,16 @@ def rollout_episode(robot, policy, seed: int, split: str, prompt: str, beta: flo
     return episode
 
 
-def collect(robot, policy, out: Path, split: str, seeds: list[int], prompts: tuple[str, ...], beta: float = 0.0,
-            progress: bool = True) -> Path:  # fmt: skip
+def collect(
+    robot,
+    policy,
+    out: Path,
+    split: str,
+    seeds: list[int],
+    prompts: tuple[str, ...],
+    beta: float = 0.0,
+    progress: bool = True,
+) -> Path:
     """Roll out `seeds`, write one .npz each and the split's index (uss-sim-data's layout); returns the index."""
     from tqdm import tqdm
     from uss_sim.dataset import FORMAT_VERSION, episode_path, write_episode
@@ -70,24 +79,37 @@ def collect(robot, policy, out: Path, split: str, seeds: list[int], prompts: tup
         path = write_episode(episode_path(out, split, seed), ep)
         outcome = json.loads(str(ep["meta"]))["outcome"]["outcome"]
         outcomes[outcome] = outcomes.get(outcome, 0) + 1
-        rows.append({"seed": seed, "file": path.name, "steps": int(ep["frames"].shape[0]), "outcome": outcome,
-                     "prompt": prompt})  # fmt: skip
+        rows.append(
+            {"seed": seed, "file": path.name, "steps": int(ep["frames"].shape[0]), "outcome": outcome, "prompt": prompt}
+        )
         bar.set_postfix(outcomes)
-    index = {"format_version": FORMAT_VERSION, "split": split, "views": robot.views,
-             "image_size": robot.rig.image_size, "max_steps": robot.max_steps, "noise": 0.0, "out": str(out),
-             "dagger": {"policy": policy.name, "prompts": list(prompts), "beta": beta, "outcomes": outcomes},
-             "episodes": rows}  # fmt: skip
+    index = {
+        "format_version": FORMAT_VERSION,
+        "split": split,
+        "views": robot.views,
+        "image_size": robot.rig.image_size,
+        "max_steps": robot.max_steps,
+        "noise": 0.0,
+        "out": str(out),
+        "dagger": {"policy": policy.name, "prompts": list(prompts), "beta": beta, "outcomes": outcomes},
+        "episodes": rows,
+    }
     index_path = out / f"index_{split}.json"
     index_path.write_text(json.dumps(index, indent=1))
     return index_path
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="uss-dagger", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)  # fmt: skip
+    p = argparse.ArgumentParser(
+        prog="uss-dagger", description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     p.add_argument("--server", default=None, help="uss-serve WebSocket address of the policy to roll out")
-    p.add_argument("--policy", choices=("server", "teacher", "still"), default="server",
-                   help="who drives (teacher/still: for checks without a server)")
+    p.add_argument(
+        "--policy",
+        choices=("server", "teacher", "still"),
+        default="server",
+        help="who drives (teacher/still: for checks without a server)",
+    )
     p.add_argument("--out", type=Path, required=True, help="output folder (a uss-sim-data style dataset)")
     p.add_argument("--split", choices=("stt", "dt", "at"), default="dt")
     p.add_argument("--episodes", type=int, default=20)
@@ -113,12 +135,23 @@ def main(argv: list[str] | None = None) -> int:
     from uss_sim.policies import make_policy
     from uss_sim.sim_robot import SimRobot
 
-    policy = make_policy(args.policy, url=args.server, timeout=args.timeout) if args.policy == "server" else (
-        make_policy(args.policy))  # fmt: skip
+    policy = (
+        make_policy(args.policy, url=args.server, timeout=args.timeout)
+        if args.policy == "server"
+        else (make_policy(args.policy))
+    )
     robot = SimRobot(views=3, image_size=args.image_size, max_steps=args.max_steps)
     try:
-        index = collect(robot, policy, args.out, args.split, list(range(args.seed, args.seed + args.episodes)),
-                        prompts, args.beta, progress=not args.no_progress)  # fmt: skip
+        index = collect(
+            robot,
+            policy,
+            args.out,
+            args.split,
+            list(range(args.seed, args.seed + args.episodes)),
+            prompts,
+            args.beta,
+            progress=not args.no_progress,
+        )
     except (OSError, TimeoutError) as exc:
         print(f"uss-dagger: error: cannot reach the server at {args.server}: {exc}", file=sys.stderr)
         return 2

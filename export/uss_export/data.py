@@ -32,8 +32,21 @@ from .petr import quaternion_to_rotation
 from .training import WindowBatch
 
 FORMAT_VERSION = 1  # uss_sim.dataset.FORMAT_VERSION; read here without importing the simulator (MuJoCo)
-_EPISODE_KEYS = ("frames", "waypoints", "visibility", "intrinsics", "poses", "prompt_view", "prompt_text",
-                 "prompt_box", "prompt_point", "prompt_mask", "robot_pose", "target_pose", "meta")  # fmt: skip
+_EPISODE_KEYS = (
+    "frames",
+    "waypoints",
+    "visibility",
+    "intrinsics",
+    "poses",
+    "prompt_view",
+    "prompt_text",
+    "prompt_box",
+    "prompt_point",
+    "prompt_mask",
+    "robot_pose",
+    "target_pose",
+    "meta",
+)
 # The target's coarse upright cuboid for the token labels: half extents (m) around its base, as the simulator's
 # box prompt (uss_sim.world.cuboid, arms and legs included), and its top when the meta lacks a height.
 _TARGET_HALF_EXTENT = 0.3
@@ -68,8 +81,9 @@ def read_index(root: str | os.PathLike, splits: tuple[str, ...] | None = None) -
         if splits is not None and split not in splits:
             continue
         for row in index["episodes"]:
-            records.append(EpisodeRecord(root / row["file"], split, int(row["seed"]), int(row["steps"]),
-                                         str(row["outcome"])))  # fmt: skip
+            records.append(
+                EpisodeRecord(root / row["file"], split, int(row["seed"]), int(row["steps"]), str(row["outcome"]))
+            )
     if splits is not None:
         missing = set(splits) - {r.split for r in records}
         if missing:
@@ -96,8 +110,9 @@ class EpisodeStore:
     and kept in RAM.
     """
 
-    def __init__(self, roots: list[str | os.PathLike], cache_dir: str | os.PathLike,
-                 splits: tuple[str, ...] | None = None):  # fmt: skip
+    def __init__(
+        self, roots: list[str | os.PathLike], cache_dir: str | os.PathLike, splits: tuple[str, ...] | None = None
+    ):
         if not roots:
             raise ValueError("roots: expected at least one dataset folder, got none")
         self.records: list[EpisodeRecord] = []
@@ -127,8 +142,9 @@ class EpisodeStore:
             small["meta"] = json.loads(str(small["meta"]))
             small["prompt_text"] = str(small["prompt_text"])
             if small["meta"].get("format_version") != FORMAT_VERSION:
-                raise ValueError(f"{record.path}: format_version {small['meta'].get('format_version')!r}, "
-                                 f"expected {FORMAT_VERSION}")  # fmt: skip
+                raise ValueError(
+                    f"{record.path}: format_version {small['meta'].get('format_version')!r}, expected {FORMAT_VERSION}"
+                )
             self._small[i] = small
             self._frames[i] = np.load(cache, mmap_mode="r")
         return {**self._small[i], "frames": self._frames[i]}
@@ -153,8 +169,10 @@ class EpisodeStore:
 def window_frames(j: int, loss_steps: int, memory_length: int) -> tuple[list[int], int]:
     """Frame indices of the window ending in loss steps j .. j+n-1, and its number of context frames."""
     if j < 0 or loss_steps < 1 or memory_length < 0:
-        raise ValueError(f"window_frames: expected j >= 0, loss_steps >= 1, memory_length >= 0; "
-                         f"got {j}, {loss_steps}, {memory_length}")  # fmt: skip
+        raise ValueError(
+            f"window_frames: expected j >= 0, loss_steps >= 1, memory_length >= 0; "
+            f"got {j}, {loss_steps}, {memory_length}"
+        )
     frames = [0, *range(max(1, j - memory_length), j + loss_steps)]  # frame 0 always: the prompt's frame
     return frames, len(frames) - loss_steps
 
@@ -162,9 +180,16 @@ def window_frames(j: int, loss_steps: int, memory_length: int) -> tuple[list[int
 class WindowSampler:
     """Draws training windows (`WindowBatch`) from an `EpisodeStore`, one prompt type per batch."""
 
-    def __init__(self, store: EpisodeStore, cfg: USSConfig, loss_steps: int = 4, batch_size: int = 1,
-                 tokenizer: ClipTokenizer | None = None, folder_weights: list[float] | None = None,
-                 context_frames: int | None = None):  # fmt: skip
+    def __init__(
+        self,
+        store: EpisodeStore,
+        cfg: USSConfig,
+        loss_steps: int = 4,
+        batch_size: int = 1,
+        tokenizer: ClipTokenizer | None = None,
+        folder_weights: list[float] | None = None,
+        context_frames: int | None = None,
+    ):
         """folder_weights: share of the draws given to each dataset folder (in the store's order), e.g. [1, 1]
         for half original data and half DAgger rollouts; None draws every window with equal probability.
         context_frames: at most this many memory-filling frames before the loss steps (besides the prompt
@@ -187,16 +212,20 @@ class WindowSampler:
         # Window end points: every j with j + n <= t, so each frame of an episode can be a loss step.
         starts = [max(0, r.steps - loss_steps + 1) for r in store.records]
         if sum(starts) == 0:
-            raise ValueError(f"data: no episode has {loss_steps} frames (loss_steps); episodes hold "
-                             f"{[r.steps for r in store.records]} frames")  # fmt: skip
+            raise ValueError(
+                f"data: no episode has {loss_steps} frames (loss_steps); episodes hold "
+                f"{[r.steps for r in store.records]} frames"
+            )
         self._cumulative = np.cumsum(starts)  # [episodes]
         self._folders = None
         if folder_weights is not None:
             folders = list(dict.fromkeys(r.path.parent for r in store.records))  # in the store's order
             bad = any(not w >= 0 for w in folder_weights) or not sum(folder_weights)
             if len(folder_weights) != len(folders) or bad:
-                raise ValueError(f"folder_weights: expected {len(folders)} weights >= 0 (one per data folder, not "
-                                 f"all 0), got {folder_weights}")  # fmt: skip
+                raise ValueError(
+                    f"folder_weights: expected {len(folders)} weights >= 0 (one per data folder, not "
+                    f"all 0), got {folder_weights}"
+                )
             # Per folder: its episodes' indices and the cumulative window counts within it.
             self._folders = []
             for folder in folders:
@@ -218,8 +247,9 @@ class WindowSampler:
         if self._folders is None:
             for flat in rng.integers(0, self.windows, size=self.batch_size):
                 i = int(np.searchsorted(self._cumulative, flat, side="right"))
-                items.append(self.window(i, self._batchable(i, int(flat - (self._cumulative[i - 1] if i else 0))),
-                                         prompt_type))  # fmt: skip
+                items.append(
+                    self.window(i, self._batchable(i, int(flat - (self._cumulative[i - 1] if i else 0))), prompt_type)
+                )
             return collate(items, prompt_type)
         for folder in rng.choice(len(self._folders), size=self.batch_size, p=self._folder_p):
             idx, cumulative = self._folders[folder]
@@ -249,8 +279,10 @@ class WindowSampler:
             raise ValueError(f"{path}: {v} views, the {cfg.name!r} config takes {cfg.views}")
         hw = cfg.image_size
         if (fh, fw) != (hw, hw):
-            raise ValueError(f"{path}: frames are {fw}x{fh}, the model input is {hw}x{hw} (render the data with "
-                             f"uss-sim-data --image-size {hw})")  # fmt: skip
+            raise ValueError(
+                f"{path}: frames are {fw}x{fh}, the model input is {hw}x{hw} (render the data with "
+                f"uss-sim-data --image-size {hw})"
+            )
         if self.features is not None:  # the frozen encoder's output for these frames, [t, v, 1 + p, W]
             pixels = {"features": self.features.frames(episode, frames_idx)}
         else:
@@ -268,8 +300,10 @@ class WindowSampler:
         }
         if cfg.command_input:  # [t, 3] (vx, vy, yaw rate) executed before each frame
             if "commands" not in ep:
-                raise ValueError(f"{path}: no 'commands' array; a model with command_input needs the executed "
-                                 "commands (record the data with uss-sim-data or uss-dagger)")  # fmt: skip
+                raise ValueError(
+                    f"{path}: no 'commands' array; a model with command_input needs the executed "
+                    "commands (record the data with uss-sim-data or uss-dagger)"
+                )
             out["last_command"] = torch.from_numpy(last_commands(ep, frames_idx))
         if prompt_type == "text":
             prompt = self.tokenizer.prompt(ep["prompt_text"], cfg.max_text_nouns)
@@ -364,9 +398,11 @@ def target_token_labels(ep: dict, frames_idx: list[int], cfg: USSConfig) -> np.n
     size, grid = cfg.image_size, cfg.grid
     x1, x2, y1, y2 = (np.clip(a, 0, size) for a in (x1, x2, y1, y2))
     edges = np.arange(grid + 1) * (size / grid)
+
     def cover(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:  # [t, v] -> [t, v, grid] share of each cell row/col
         overlap = np.minimum(hi[..., None], edges[1:]) - np.maximum(lo[..., None], edges[:-1])
         return np.clip(overlap / (size / grid), 0.0, 1.0)
+
     labels = cover(y1, y2)[..., :, None] * cover(x1, x2)[..., None, :]  # [t, v, grid, grid], rows then columns
     visible = ep["visibility"][frames_idx].astype(bool)  # [t, v]
     return (labels.reshape(*labels.shape[:2], grid * grid) * visible[..., None]).astype(np.float32)
@@ -389,18 +425,28 @@ def collate(items: list[dict], prompt_type: str) -> WindowBatch:
     frames = min(length)
     if any(n != frames for n in length):
         if min(x["context_frames"] for x in items) == 0:
-            raise ValueError("collate: a window without context (frame 0 as a loss step) cannot share a batch with "
-                             "longer windows; draw j >= 1 for batches (WindowSampler does)")  # fmt: skip
+            raise ValueError(
+                "collate: a window without context (frame 0 as a loss step) cannot share a batch with "
+                "longer windows; draw j >= 1 for batches (WindowSampler does)"
+            )
         # Windows near an episode's start are shorter. Cut the others' oldest context frames (never frame 0,
         # the prompt frame) so the batch is rectangular; those windows then see a shorter memory.
         cut = []
         for x, n in zip(items, length, strict=True):
             keep = [0, *range(n - frames + 1, n)]
             drop = n - frames
-            cut.append({**{k: (v[keep] if k in _PER_FRAME else v) for k, v in x.items()},
-                        "context_frames": x["context_frames"] - drop})  # fmt: skip
+            cut.append(
+                {
+                    **{k: (v[keep] if k in _PER_FRAME else v) for k, v in x.items()},
+                    "context_frames": x["context_frames"] - drop,
+                }
+            )
         items = cut
     stacked = {k: torch.stack([x[k] for x in items]) for k in items[0] if k != "context_frames"}
     stacked.setdefault("images", None)  # windows from an encoder feature cache carry "features" instead
-    return WindowBatch(prompt_type=prompt_type, context_frames=items[0]["context_frames"],
-                       geometry_valid=torch.ones(len(items), dtype=torch.bool), **stacked)  # fmt: skip
+    return WindowBatch(
+        prompt_type=prompt_type,
+        context_frames=items[0]["context_frames"],
+        geometry_valid=torch.ones(len(items), dtype=torch.bool),
+        **stacked,
+    )

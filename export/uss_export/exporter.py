@@ -169,7 +169,10 @@ def metadata(cfg: mc.USSConfig, paths: dict[str, Path], provenance: dict, fp16: 
 def _git_commit() -> str | None:
     try:
         out = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5,
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
             cwd=Path(__file__).resolve().parent,
         )
     except (OSError, subprocess.SubprocessError):
@@ -177,8 +180,9 @@ def _git_commit() -> str | None:
     return out.stdout.strip() or None
 
 
-def export_graph(wrapper: nn.Module, spec: GraphSpec, example: dict[str, np.ndarray], path: Path,
-                 inputs: tuple[str, ...]) -> None:  # fmt: skip
+def export_graph(
+    wrapper: nn.Module, spec: GraphSpec, example: dict[str, np.ndarray], path: Path, inputs: tuple[str, ...]
+) -> None:
     args = tuple(torch.from_numpy(np.ascontiguousarray(example[name])) for name in inputs)
     # Constant folding is left to ONNX Runtime at load time: the file then holds exactly the parameters
     # (and registered buffers) under their module names, which is what the weight-count checks read.
@@ -195,8 +199,9 @@ def export_graph(wrapper: nn.Module, spec: GraphSpec, example: dict[str, np.ndar
     )
 
 
-def check_parity(wrapper: nn.Module, spec: GraphSpec, example: dict[str, np.ndarray], path: Path, fp16: bool,
-                 inputs: tuple[str, ...]) -> float:  # fmt: skip
+def check_parity(
+    wrapper: nn.Module, spec: GraphSpec, example: dict[str, np.ndarray], path: Path, fp16: bool, inputs: tuple[str, ...]
+) -> float:
     """Largest deviation of ONNX Runtime from eager on the example inputs; raises when out of tolerance."""
     import onnxruntime as ort
 
@@ -275,18 +280,27 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fp16", action="store_true", help="float16 compute in the step graph (float32 I/O)")
     parser.add_argument("--seed", type=int, default=0, help="seed for random initialisation (default 0)")
     parser.add_argument("--no-verify", action="store_true", help="skip the ONNX Runtime vs PyTorch parity check")
-    parser.add_argument("--evaluation", type=Path, default=None,
-                        help="JSON of evaluation figures (e.g. uss-eval tables) to carry in the model's provenance")
-    parser.add_argument("--memory-length", type=int, default=None,
-                        help="memory-bank frames to serve with (default: the checkpoint's; 0 = only the prompt "
-                        "anchor, the inference-time 'no memory' ablation of a trained model)")
+    parser.add_argument(
+        "--evaluation",
+        type=Path,
+        default=None,
+        help="JSON of evaluation figures (e.g. uss-eval tables) to carry in the model's provenance",
+    )
+    parser.add_argument(
+        "--memory-length",
+        type=int,
+        default=None,
+        help="memory-bank frames to serve with (default: the checkpoint's; 0 = only the prompt "
+        "anchor, the inference-time 'no memory' ablation of a trained model)",
+    )
     parser.add_argument("--out", required=True, type=Path, help="main graph file, e.g. uss.onnx")
     args = parser.parse_args(argv)
     if not args.out.name.endswith(".onnx"):
         parser.error(f"--out must end in .onnx, got {args.out.name!r}")
     try:
-        model, provenance = build_model(args.config, args.checkpoint, args.vision_ckpt, args.text_ckpt, args.seed,
-                                         args.memory_length)
+        model, provenance = build_model(
+            args.config, args.checkpoint, args.vision_ckpt, args.text_ckpt, args.seed, args.memory_length
+        )
     except (KeyError, FileNotFoundError, ValueError) as exc:
         parser.error(str(exc.args[0] if isinstance(exc, KeyError) else exc))
     if args.evaluation is not None:
@@ -296,8 +310,10 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--evaluation: expected a readable JSON file, got {args.evaluation} ({exc})")
     print(f"uss-export: config {model.cfg.name}, weights {provenance['weights']}", file=sys.stderr)
     if not provenance.get("trained"):
-        print("uss-export: WARNING: these weights are UNTRAINED (seeded random); the model will not track.",
-              file=sys.stderr)
+        print(
+            "uss-export: WARNING: these weights are UNTRAINED (seeded random); the model will not track.",
+            file=sys.stderr,
+        )
     paths = export_model(model, args.out, provenance, fp16=args.fp16, verify=not args.no_verify)
     for path in paths.values():
         print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")

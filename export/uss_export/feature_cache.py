@@ -45,9 +45,11 @@ class EncoderFeatureCache:
     def __init__(self, model: USS, store: EpisodeStore, device: torch.device | str = "cpu"):
         trains = [name for name, p in model.vision.named_parameters() if p.requires_grad]
         if trains:
-            raise ValueError(f"feature cache: the image encoder trains ({len(trains)} tensors, e.g. {trains[0]}); "
-                             "cached features would go stale (train with --trainable-blocks 0, or without the "
-                             "cache)")  # fmt: skip
+            raise ValueError(
+                f"feature cache: the image encoder trains ({len(trains)} tensors, e.g. {trains[0]}); "
+                "cached features would go stale (train with --trainable-blocks 0, or without the "
+                "cache)"
+            )
         self.model, self.store, self.device = model, store, torch.device(device)
         self.fingerprint = encoder_fingerprint(model)
         self._features: dict[int, np.ndarray] = {}

@@ -88,8 +88,10 @@ def target_attention_loss(weights: torch.Tensor, cover: torch.Tensor) -> torch.T
     Not the paper's: the auxiliary term of docs/ARCHITECTURE.md, "Training at small scale".
     """
     if weights.dim() < 2 or weights.shape[:-2] != cover.shape[:-1] or weights.shape[-1] != cover.shape[-1]:
-        raise ValueError(f"attention weights {list(weights.shape)} do not match cover {list(cover.shape)} "
-                         "(expected [..., r, p] and [..., p])")  # fmt: skip
+        raise ValueError(
+            f"attention weights {list(weights.shape)} do not match cover {list(cover.shape)} "
+            "(expected [..., r, p] and [..., p])"
+        )
     total = cover.sum(-1, keepdim=True)  # [..., 1]
     seen = total[..., 0] > 0  # [...]
     if not bool(seen.any()):
@@ -151,7 +153,10 @@ def uss_loss(
     att = target_attention_loss(attention_weights, token_cover) if attention_weights is not None else wp.new_zeros(())
     if (position is None) != (position_target is None):
         raise ValueError("position, position_target: give both or neither")
-    pos = (target_position_loss(position, position_target, visible.bool().any(-1), beta) if position is not None
-           else wp.new_zeros(()))  # fmt: skip
+    pos = (
+        target_position_loss(position, position_target, visible.bool().any(-1), beta)
+        if position is not None
+        else wp.new_zeros(())
+    )
     total = wp + lambda_pres * pres + lambda_wm * wm + lambda_token * tok + lambda_attn * att + lambda_pos * pos
     return LossTerms(total, wp, pres, wm, tok, att, pos)

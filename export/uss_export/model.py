@@ -254,9 +254,17 @@ class USS(nn.Module):
             check_input("last_command", last_command, (None, 3))
         frame_tokens = self.representation.project(self.image_features(images))  # [n, p, c]
         state, presence = self.sparse_state(
-            self.representation, frame_tokens, prompt_tokens, prompt_mask, memory, memory_age, memory_valid,
-            intrinsics, poses, geometry_valid,
-        )  # fmt: skip
+            self.representation,
+            frame_tokens,
+            prompt_tokens,
+            prompt_mask,
+            memory,
+            memory_age,
+            memory_valid,
+            intrinsics,
+            poses,
+            geometry_valid,
+        )
         waypoints = self.waypoint_head(state, last_command)  # [b, m, 2]
         return StepOutput(waypoints, presence, frame_tokens.reshape(-1, cfg.views, cfg.num_tokens, cfg.dim), state)
 
@@ -307,7 +315,15 @@ class StepGraph(nn.Module):
         last_command: torch.Tensor | None = None,  # an input of the graph only when cfg.command_input
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         out = self.model.step(
-            images, prompt_tokens, prompt_mask, memory, memory_age, memory_valid, intrinsics, poses, geometry_valid,
+            images,
+            prompt_tokens,
+            prompt_mask,
+            memory,
+            memory_age,
+            memory_valid,
+            intrinsics,
+            poses,
+            geometry_valid,
             last_command,
         )
         return out.waypoints, out.presence_logits, out.frame_tokens

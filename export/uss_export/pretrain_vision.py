@@ -40,8 +40,11 @@ _SPLITS = ("stt",)  # one person in view: the cover label is "a person", not "th
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="uss-pretrain-vision", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)  # fmt: skip
+    p = argparse.ArgumentParser(
+        prog="uss-pretrain-vision",
+        description=__doc__.splitlines()[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     p.add_argument("--config", default="tiny", help="model config name whose image encoder is trained")
     p.add_argument("--data", action="append", required=True, type=Path, help="uss-sim-data folder(s) with stt")
     p.add_argument("--out", required=True, type=Path, help="checkpoint to write (PE layout, `visual.` keys)")
@@ -121,14 +124,24 @@ def run(args: argparse.Namespace) -> Path:
         prior = float(F.binary_cross_entropy(cover.mean().clamp(1e-4, 1 - 1e-4).expand_as(cover), cover))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     state = {f"visual.{k}": v for k, v in encoder.state_dict().items()}
-    meta = {"config": cfg.name, "steps": args.steps, "frames_per_step": args.frames, "seed": args.seed,
-            "data": store.summary(), "fixed_batch_bce": probe, "fixed_batch_bce_constant": prior}  # fmt: skip
+    meta = {
+        "config": cfg.name,
+        "steps": args.steps,
+        "frames_per_step": args.frames,
+        "seed": args.seed,
+        "data": store.summary(),
+        "fixed_batch_bce": probe,
+        "fixed_batch_bce_constant": prior,
+    }
     torch.save({"state_dict": state, "uss_meta": json.dumps(meta)}, args.out)
     args.out.with_suffix(".history.jsonl").write_text("".join(json.dumps(h) + "\n" for h in history))
-    plot_curves(history, args.out.with_suffix(".curves.png"), title=f"{args.out.name}: person-cover BCE",
-                terms=("loss", "lr"))  # fmt: skip
-    print(f"uss-pretrain-vision: cover BCE on a fixed batch {probe:.4f} (constant prior {prior:.4f}); "
-          f"wrote {args.out}", file=sys.stderr)  # fmt: skip
+    plot_curves(
+        history, args.out.with_suffix(".curves.png"), title=f"{args.out.name}: person-cover BCE", terms=("loss", "lr")
+    )
+    print(
+        f"uss-pretrain-vision: cover BCE on a fixed batch {probe:.4f} (constant prior {prior:.4f}); wrote {args.out}",
+        file=sys.stderr,
+    )
     return args.out
 
 

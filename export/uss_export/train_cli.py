@@ -37,91 +37,194 @@ from .training import apply_freezing, build_optimizer, cosine_schedule, train_st
 
 # Arguments that fix the run: a resumed run must repeat them, or its schedule and data would silently change.
 _PROBE_SEED = 0x9B0BE  # fixed probe windows, the same for every run and seed
-_RECIPE_KEYS = ("seed", "steps", "loss_steps", "context_frames", "batch_size", "warmup", "prompts", "splits", "data",
-                "data_weights", "command_dropout")  # fmt: skip
+_RECIPE_KEYS = (
+    "seed",
+    "steps",
+    "loss_steps",
+    "context_frames",
+    "batch_size",
+    "warmup",
+    "prompts",
+    "splits",
+    "data",
+    "data_weights",
+    "command_dropout",
+)
 _RECIPE_DEFAULTS = {"command_dropout": 0.0}  # what a checkpoint saved before the key existed was trained with
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="uss-train", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)  # fmt: skip
+    p = argparse.ArgumentParser(
+        prog="uss-train", description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     p.add_argument("--config", default="tiny", help="model config name (uss_serve.model_config.CONFIGS)")
-    p.add_argument("--data", action="append", required=True, type=Path,
-                   help="uss-sim-data folder (repeat for several, e.g. the DAgger round's)")
-    p.add_argument("--data-weight", action="append", type=float, default=None,
-                   help="share of the draws per --data folder, in order (default: every window equally likely)")
+    p.add_argument(
+        "--data",
+        action="append",
+        required=True,
+        type=Path,
+        help="uss-sim-data folder (repeat for several, e.g. the DAgger round's)",
+    )
+    p.add_argument(
+        "--data-weight",
+        action="append",
+        type=float,
+        default=None,
+        help="share of the draws per --data folder, in order (default: every window equally likely)",
+    )
     p.add_argument("--out", required=True, type=Path, help="checkpoint to write, e.g. runs/main/uss.pt")
-    p.add_argument("--epochs", type=float, default=None,
-                   help="passes over the data, one pass = each frame a loss step once on average "
-                        "(default: the config's epochs; --steps overrides)")
+    p.add_argument(
+        "--epochs",
+        type=float,
+        default=None,
+        help="passes over the data, one pass = each frame a loss step once on average "
+        "(default: the config's epochs; --steps overrides)",
+    )
     p.add_argument("--steps", type=int, default=None, help="optimiser steps in all (overrides --epochs)")
     p.add_argument("--seed", type=int, default=0, help="weights, window draws; the run is a function of it")
     p.add_argument("--splits", default=None, help="comma list of splits to train on (default: all found)")
     p.add_argument("--prompts", default=",".join(PROMPT_TYPES), help="prompt types, cycled one per step")
     p.add_argument("--loss-steps", type=int, default=4, help="loss steps per window (after the context frames)")
-    p.add_argument("--context-frames", type=int, default=None,
-                   help="memory-filling frames before a window's loss steps (default: memory_length, a full bank)")
+    p.add_argument(
+        "--context-frames",
+        type=int,
+        default=None,
+        help="memory-filling frames before a window's loss steps (default: memory_length, a full bank)",
+    )
     p.add_argument("--batch-size", type=int, default=1, help="windows per step (paper: 1 per GPU)")
     p.add_argument("--warmup", type=int, default=None, help="linear warm-up steps (default: 3%% of steps)")
     p.add_argument("--lr", type=float, default=None, help="planner learning rate (default: the config's, 5e-5)")
-    p.add_argument("--backbone-lr-mult", type=float, default=None,
-                   help="learning-rate factor of the PE towers (default: the config's, 0.1)")
-    p.add_argument("--trainable-blocks", type=int, default=None,
-                   help="image-encoder blocks trained, counted from the last (default: the config's); with --init it "
-                        "unfreezes (or freezes) blocks of the initial model's encoder")
+    p.add_argument(
+        "--backbone-lr-mult",
+        type=float,
+        default=None,
+        help="learning-rate factor of the PE towers (default: the config's, 0.1)",
+    )
+    p.add_argument(
+        "--trainable-blocks",
+        type=int,
+        default=None,
+        help="image-encoder blocks trained, counted from the last (default: the config's); with --init it "
+        "unfreezes (or freezes) blocks of the initial model's encoder",
+    )
     p.add_argument("--memory-length", type=int, default=None, help="memory-bank frames (ablation: 0)")
     p.add_argument("--no-world-model", action="store_true", help="ablation: train without L_wm and the EMA target")
-    p.add_argument("--lambda-wm", type=float, default=None,
-                   help="weight of L_wm (default: the config's, the paper's 0.2); 0 with --init fine-tunes a model "
-                        "that has a world model without its loss (the ablation of a later training stage)")
-    p.add_argument("--control-waypoint-weight", type=float, default=None,
-                   help="L_wp weight of the first and last waypoint, the two the velocity rule reads, against 1 for "
-                        "the others (mean-normalised; default: the config's, 1 = the paper's uniform L_wp); "
-                        "allowed with --init")
-    p.add_argument("--planner-init", choices=("trunc_normal", "xavier"), default=None,
-                   help="planner Linear init (default: the config's)")
-    p.add_argument("--petr-on-tokens", action="store_true",
-                   help="add the PETR code to the fused tokens (keys and values), not to the keys only")
-    p.add_argument("--command-input", action="store_true",
-                   help="the waypoint decoder also reads the previous velocity command, not the paper's "
-                        "(docs/ARCHITECTURE.md, 'The last command'; the server feeds the command it sent last)")
-    p.add_argument("--command-dropout", type=float, default=0.0,
-                   help="with a --command-input model: share of training frames whose previous command is zeroed "
-                        "(history dropout against copying it; 0 = off; allowed with --init; the probe never drops)")
-    p.add_argument("--lambda-pres", type=float, default=None,
-                   help="weight of L_pres (default: the config's, the paper's 0.05)")
-    p.add_argument("--presence-pos-weight", type=float, default=None,
-                   help="BCE weight of L_pres's visible views (default 1.0, the paper's; docs/ARCHITECTURE.md, "
-                        "'The target in a side camera, from the start of training')")
-    p.add_argument("--lambda-token", type=float, default=None,
-                   help="weight of the auxiliary per-token target loss, not the paper's (default: the config's; "
-                        "0 = the paper's objective exactly)")
-    p.add_argument("--lambda-attn", type=float, default=None,
-                   help="weight of the auxiliary loss pointing one view-decoder attention head at the target, not "
-                        "the paper's (default: the config's; 0 = off)")
-    p.add_argument("--lambda-pos", type=float, default=None,
-                   help="weight of the auxiliary loss reading the target's robot-frame position off the view states, "
-                        "not the paper's (default: the config's; 0 = off)")
-    p.add_argument("--vision-checkpoint", type=Path, default=None,
-                   help="PE-Spatial checkpoint for the image encoder (a released one, or uss-pretrain-vision's)")
-    p.add_argument("--init", type=Path, default=None,
-                   help="start from this checkpoint's weights and config (fresh optimiser and schedule)")
+    p.add_argument(
+        "--lambda-wm",
+        type=float,
+        default=None,
+        help="weight of L_wm (default: the config's, the paper's 0.2); 0 with --init fine-tunes a model "
+        "that has a world model without its loss (the ablation of a later training stage)",
+    )
+    p.add_argument(
+        "--control-waypoint-weight",
+        type=float,
+        default=None,
+        help="L_wp weight of the first and last waypoint, the two the velocity rule reads, against 1 for "
+        "the others (mean-normalised; default: the config's, 1 = the paper's uniform L_wp); "
+        "allowed with --init",
+    )
+    p.add_argument(
+        "--planner-init",
+        choices=("trunc_normal", "xavier"),
+        default=None,
+        help="planner Linear init (default: the config's)",
+    )
+    p.add_argument(
+        "--petr-on-tokens",
+        action="store_true",
+        help="add the PETR code to the fused tokens (keys and values), not to the keys only",
+    )
+    p.add_argument(
+        "--command-input",
+        action="store_true",
+        help="the waypoint decoder also reads the previous velocity command, not the paper's "
+        "(docs/ARCHITECTURE.md, 'The last command'; the server feeds the command it sent last)",
+    )
+    p.add_argument(
+        "--command-dropout",
+        type=float,
+        default=0.0,
+        help="with a --command-input model: share of training frames whose previous command is zeroed "
+        "(history dropout against copying it; 0 = off; allowed with --init; the probe never drops)",
+    )
+    p.add_argument(
+        "--lambda-pres", type=float, default=None, help="weight of L_pres (default: the config's, the paper's 0.05)"
+    )
+    p.add_argument(
+        "--presence-pos-weight",
+        type=float,
+        default=None,
+        help="BCE weight of L_pres's visible views (default 1.0, the paper's; docs/ARCHITECTURE.md, "
+        "'The target in a side camera, from the start of training')",
+    )
+    p.add_argument(
+        "--lambda-token",
+        type=float,
+        default=None,
+        help="weight of the auxiliary per-token target loss, not the paper's (default: the config's; "
+        "0 = the paper's objective exactly)",
+    )
+    p.add_argument(
+        "--lambda-attn",
+        type=float,
+        default=None,
+        help="weight of the auxiliary loss pointing one view-decoder attention head at the target, not "
+        "the paper's (default: the config's; 0 = off)",
+    )
+    p.add_argument(
+        "--lambda-pos",
+        type=float,
+        default=None,
+        help="weight of the auxiliary loss reading the target's robot-frame position off the view states, "
+        "not the paper's (default: the config's; 0 = off)",
+    )
+    p.add_argument(
+        "--vision-checkpoint",
+        type=Path,
+        default=None,
+        help="PE-Spatial checkpoint for the image encoder (a released one, or uss-pretrain-vision's)",
+    )
+    p.add_argument(
+        "--init",
+        type=Path,
+        default=None,
+        help="start from this checkpoint's weights and config (fresh optimiser and schedule)",
+    )
     p.add_argument("--resume", action="store_true", help="continue --out from its last saved step")
-    p.add_argument("--stop-after", type=int, default=None,
-                   help="stop (checkpointed) after N steps of this invocation; --resume continues the same schedule")
+    p.add_argument(
+        "--stop-after",
+        type=int,
+        default=None,
+        help="stop (checkpointed) after N steps of this invocation; --resume continues the same schedule",
+    )
     p.add_argument("--save-every", type=int, default=200, help="checkpoint every N steps (and at the end)")
-    p.add_argument("--probe-windows", type=int, default=0,
-                   help="windows of the input-dependence probe run at every checkpoint (0 = off; see probe())")
-    p.add_argument("--cache", type=Path, default=None,
-                   help="uncompressed frames and, with a frozen encoder, its features (default: DATA/cache)")
-    p.add_argument("--no-feature-cache", action="store_true",
-                   help="run the frozen image encoder in every step instead of encoding each episode once into "
-                        "the cache folder (same losses, about twice the step time; the cache is only used when "
-                        "the encoder is frozen, --trainable-blocks 0)")
-    p.add_argument("--device", default="cpu",
-                   help="where to train: cpu, or cuda / cuda:N on a machine with a GPU (checkpoints load "
-                        "onto the CPU, so a GPU run resumes, exports and serves on a CPU-only machine; bit-for-bit "
-                        "determinism for a seed holds on the CPU only)")
+    p.add_argument(
+        "--probe-windows",
+        type=int,
+        default=0,
+        help="windows of the input-dependence probe run at every checkpoint (0 = off; see probe())",
+    )
+    p.add_argument(
+        "--cache",
+        type=Path,
+        default=None,
+        help="uncompressed frames and, with a frozen encoder, its features (default: DATA/cache)",
+    )
+    p.add_argument(
+        "--no-feature-cache",
+        action="store_true",
+        help="run the frozen image encoder in every step instead of encoding each episode once into "
+        "the cache folder (same losses, about twice the step time; the cache is only used when "
+        "the encoder is frozen, --trainable-blocks 0)",
+    )
+    p.add_argument(
+        "--device",
+        default="cpu",
+        help="where to train: cpu, or cuda / cuda:N on a machine with a GPU (checkpoints load "
+        "onto the CPU, so a GPU run resumes, exports and serves on a CPU-only machine; bit-for-bit "
+        "determinism for a seed holds on the CPU only)",
+    )
     p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core box)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -197,8 +300,10 @@ def training_device(name: str) -> torch.device:
         raise ValueError(f"--device: expected cpu, cuda or cuda:N, got {name!r}") from None
     if device.type == "cuda":
         if not torch.cuda.is_available():
-            raise ValueError(f"--device {name}: PyTorch sees no CUDA device here (torch.cuda.is_available() is "
-                             "False); train with --device cpu")  # fmt: skip
+            raise ValueError(
+                f"--device {name}: PyTorch sees no CUDA device here (torch.cuda.is_available() is "
+                "False); train with --device cpu"
+            )
         if device.index is not None and device.index >= torch.cuda.device_count():
             raise ValueError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) visible")
     elif device.type != "cpu":
@@ -206,8 +311,9 @@ def training_device(name: str) -> torch.device:
     return device
 
 
-def probe(model: USS, sampler: WindowSampler, windows: int, prompts: tuple[str, ...],
-          device: torch.device | str = "cpu") -> dict[str, float]:  # fmt: skip
+def probe(
+    model: USS, sampler: WindowSampler, windows: int, prompts: tuple[str, ...], device: torch.device | str = "cpu"
+) -> dict[str, float]:
     """Fit and input-dependence of the plan on `windows` fixed windows (last loss step of each, no grad).
 
     l1: the waypoint loss; l1_median: the same loss of the best constant plan (the labels' median), so a model
@@ -230,8 +336,12 @@ def probe(model: USS, sampler: WindowSampler, windows: int, prompts: tuple[str, 
         hook.remove()
     pred, label = torch.stack(preds), torch.stack(labels)  # [k, m, 2] metres
     median = label.median(dim=0).values
-    return {"l1": float((pred - label).abs().mean()), "l1_median": float((median - label).abs().mean()),
-            "pred_std": float(pred[:, -1].std(dim=0).norm()), "label_std": float(label[:, -1].std(dim=0).norm())}
+    return {
+        "l1": float((pred - label).abs().mean()),
+        "l1_median": float((median - label).abs().mean()),
+        "pred_std": float(pred[:, -1].std(dim=0).norm()),
+        "label_std": float(label[:, -1].std(dim=0).norm()),
+    }
 
 
 def read_history(path: Path, upto: int) -> list[dict]:
@@ -249,13 +359,22 @@ def simulator_version() -> str:
         return "uss-sim (version unknown: package not installed)"
 
 
-def _recipe(args: argparse.Namespace, steps: int, warmup: int, prompts: tuple[str, ...],
-            splits: tuple[str, ...] | None) -> dict:  # fmt: skip
-    return {"seed": args.seed, "steps": steps, "loss_steps": args.loss_steps, "context_frames": args.context_frames,
-            "batch_size": args.batch_size,
-            "warmup": warmup, "prompts": list(prompts), "splits": None if splits is None else list(splits),
-            "data": [str(d.resolve()) for d in args.data], "data_weights": args.data_weight,
-            "command_dropout": args.command_dropout}  # fmt: skip
+def _recipe(
+    args: argparse.Namespace, steps: int, warmup: int, prompts: tuple[str, ...], splits: tuple[str, ...] | None
+) -> dict:
+    return {
+        "seed": args.seed,
+        "steps": steps,
+        "loss_steps": args.loss_steps,
+        "context_frames": args.context_frames,
+        "batch_size": args.batch_size,
+        "warmup": warmup,
+        "prompts": list(prompts),
+        "splits": None if splits is None else list(splits),
+        "data": [str(d.resolve()) for d in args.data],
+        "data_weights": args.data_weight,
+        "command_dropout": args.command_dropout,
+    }
 
 
 def _parse_list(value: str, allowed: tuple[str, ...] | None, name: str) -> tuple[str, ...]:
@@ -288,25 +407,36 @@ def run(args: argparse.Namespace) -> Path:
     if resumed is not None:
         cfg = resumed.config
         # A resumed run keeps its own settings: a flag that would change them is refused, not silently ignored.
-        conflicts = {f"{k} (saved, given)": (getattr(cfg, k), v) for k, v in config_changes(args).items()
-                     if getattr(cfg, k) != v}  # fmt: skip
+        conflicts = {
+            f"{k} (saved, given)": (getattr(cfg, k), v) for k, v in config_changes(args).items() if getattr(cfg, k) != v
+        }
         if args.trainable_blocks is not None and args.trainable_blocks != cfg.vision.trainable_blocks:
             conflicts["trainable_blocks (saved, given)"] = (cfg.vision.trainable_blocks, args.trainable_blocks)
         if conflicts:
             raise ValueError(f"--resume: the run continues with its own settings; these flags differ: {conflicts}")
     elif init is not None:
         # The architecture is the initial weights'; only the optimisation may change (e.g. a lower lr).
-        fixed = {"--memory-length": args.memory_length,
-                 "--no-world-model": args.no_world_model or None, "--lambda-token": args.lambda_token,
-                 "--lambda-pos": args.lambda_pos,
-                 "--planner-init": args.planner_init, "--petr-on-tokens": args.petr_on_tokens or None,
-                 "--command-input": args.command_input or None}  # fmt: skip
+        fixed = {
+            "--memory-length": args.memory_length,
+            "--no-world-model": args.no_world_model or None,
+            "--lambda-token": args.lambda_token,
+            "--lambda-pos": args.lambda_pos,
+            "--planner-init": args.planner_init,
+            "--petr-on-tokens": args.petr_on_tokens or None,
+            "--command-input": args.command_input or None,
+        }
         given = [k for k, v in fixed.items() if v is not None]
         if given:
             raise ValueError(f"--init: {', '.join(given)} cannot change the architecture of {args.init}")
-        optimisation = (("lr", args.lr), ("backbone_lr_mult", args.backbone_lr_mult), ("lambda_attn", args.lambda_attn),
-                        ("lambda_wm", args.lambda_wm), ("control_waypoint_weight", args.control_waypoint_weight),
-                        ("lambda_pres", args.lambda_pres), ("presence_pos_weight", args.presence_pos_weight))
+        optimisation = (
+            ("lr", args.lr),
+            ("backbone_lr_mult", args.backbone_lr_mult),
+            ("lambda_attn", args.lambda_attn),
+            ("lambda_wm", args.lambda_wm),
+            ("control_waypoint_weight", args.control_waypoint_weight),
+            ("lambda_pres", args.lambda_pres),
+            ("presence_pos_weight", args.presence_pos_weight),
+        )
         cfg = init.config.replace(**{k: v for k, v in optimisation if v is not None})
         # Which encoder blocks train is a freezing choice, not architecture: the weights keep their shapes, so a
         # later stage may unfreeze blocks of the initial model's encoder (the paper fine-tunes its backbone).
@@ -322,8 +452,14 @@ def run(args: argparse.Namespace) -> Path:
     store = EpisodeStore(args.data, cache, splits)
     if args.data_weight is not None and len(args.data_weight) != len(args.data):
         raise ValueError(f"--data-weight: expected one per --data ({len(args.data)}), got {len(args.data_weight)}")
-    sampler = WindowSampler(store, cfg, args.loss_steps, args.batch_size, folder_weights=args.data_weight,
-                            context_frames=args.context_frames)  # fmt: skip
+    sampler = WindowSampler(
+        store,
+        cfg,
+        args.loss_steps,
+        args.batch_size,
+        folder_weights=args.data_weight,
+        context_frames=args.context_frames,
+    )
     epochs = args.epochs if args.epochs is not None else cfg.epochs
     steps = args.steps or max(1, math.ceil(epochs * sampler.windows / args.loss_steps / args.batch_size))
     if steps < 2:
@@ -361,15 +497,27 @@ def run(args: argparse.Namespace) -> Path:
     meta = {
         "trained_on": {"simulator": simulator_version(), "folders": [d.name for d in args.data], **store.summary()},
         "recipe": recipe,
-        "objective": {"lambda_pres": cfg.lambda_pres, "lambda_wm": cfg.lambda_wm if cfg.use_world_model else 0.0,
-                      "ema_momentum": cfg.ema_momentum, "world_model": cfg.use_world_model,
-                      "memory_length": cfg.memory_length, "lambda_token": cfg.lambda_token,
-                      "lambda_attn": cfg.lambda_attn, "lambda_pos": cfg.lambda_pos,
-                      "control_waypoint_weight": cfg.control_waypoint_weight,
-                      "presence_pos_weight": cfg.presence_pos_weight},  # fmt: skip
-        "optimiser": {"lr": cfg.lr, "backbone_lr_mult": cfg.backbone_lr_mult, "weight_decay": cfg.weight_decay,
-                      "grad_clip": cfg.grad_clip, "schedule": "cosine", "trainable_vision_blocks":
-                      cfg.vision.trainable_blocks, "parameters": counts},  # fmt: skip
+        "objective": {
+            "lambda_pres": cfg.lambda_pres,
+            "lambda_wm": cfg.lambda_wm if cfg.use_world_model else 0.0,
+            "ema_momentum": cfg.ema_momentum,
+            "world_model": cfg.use_world_model,
+            "memory_length": cfg.memory_length,
+            "lambda_token": cfg.lambda_token,
+            "lambda_attn": cfg.lambda_attn,
+            "lambda_pos": cfg.lambda_pos,
+            "control_waypoint_weight": cfg.control_waypoint_weight,
+            "presence_pos_weight": cfg.presence_pos_weight,
+        },
+        "optimiser": {
+            "lr": cfg.lr,
+            "backbone_lr_mult": cfg.backbone_lr_mult,
+            "weight_decay": cfg.weight_decay,
+            "grad_clip": cfg.grad_clip,
+            "schedule": "cosine",
+            "trainable_vision_blocks": cfg.vision.trainable_blocks,
+            "parameters": counts,
+        },
         "prompt_model": "one model for all prompt types " + ",".join(prompts) + " (one type per step, cycled)",
         "init": args.init.name if args.init else None,
         "vision_checkpoint": args.vision_checkpoint.name if args.vision_checkpoint else None,
@@ -393,16 +541,18 @@ def run(args: argparse.Namespace) -> Path:
         meta["wall_s"] = meta.get("wall_s", 0.0) + time.perf_counter() - save.since
         save.since = time.perf_counter()
         state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()}
-        save_training_checkpoint(args.out, TrainingCheckpoint(cfg, model.state_dict(), state, step,
-                                                              {**meta, "device": str(device)}))  # fmt: skip
+        save_training_checkpoint(
+            args.out, TrainingCheckpoint(cfg, model.state_dict(), state, step, {**meta, "device": str(device)})
+        )
         if history:
             plot_curves(history, curves_path, title=f"{args.out.name}: {cfg.name}, {step} steps")
         if args.probe_windows:
             row = {"step": step, **probe(model, sampler, args.probe_windows, prompts, device)}
             with probe_path.open("a") as f:
                 f.write(json.dumps(row) + "\n")
-            tqdm.write(f"uss-train: probe at step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()
-                                                                          if k != "step"))  # fmt: skip
+            tqdm.write(
+                f"uss-train: probe at step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items() if k != "step")
+            )
 
     save.since = time.perf_counter()
     bar = tqdm(total=steps, initial=start, desc="uss-train", unit="step", disable=args.no_progress, mininterval=2)

@@ -78,8 +78,11 @@ class WindowBatch:
         if (self.images is None) == (self.features is None):
             raise ValueError("images, features: expected exactly one of them (pixels, or the encoder's output)")
         hw = cfg.image_size
-        name, pixels, per_frame = (("images", self.images, (3, hw, hw)) if self.images is not None else
-                                   ("features", self.features, (1 + cfg.num_tokens, cfg.vision.width)))  # fmt: skip
+        name, pixels, per_frame = (
+            ("images", self.images, (3, hw, hw))
+            if self.images is not None
+            else ("features", self.features, (1 + cfg.num_tokens, cfg.vision.width))
+        )
         if pixels.dim() != 3 + len(per_frame):
             raise ValueError(f"{name}: expected [b, t, v, {', '.join(map(str, per_frame))}], got {list(pixels.shape)}")
         b, t, v = pixels.shape[:3]
@@ -112,9 +115,12 @@ class WindowBatch:
             "box": {"box": (b, 4)},
             "point": {"point": (b, 2)},
             "mask": {"mask": (b, 1, hw, hw)},
-            "text": {"token_ids": (b, cfg.text.context_length), "noun_index": (b, cfg.max_text_nouns),
-                     "noun_mask": (b, cfg.max_text_nouns)},
-        }[self.prompt_type]  # fmt: skip
+            "text": {
+                "token_ids": (b, cfg.text.context_length),
+                "noun_index": (b, cfg.max_text_nouns),
+                "noun_mask": (b, cfg.max_text_nouns),
+            },
+        }[self.prompt_type]
         dtypes = {"token_ids": torch.int64, "noun_index": torch.int64, "noun_mask": torch.bool}
         for name, shape in needed.items():
             value = getattr(self, name)
@@ -226,8 +232,9 @@ def param_groups(model: USS) -> list[dict]:
 def build_optimizer(model: USS) -> torch.optim.AdamW:
     """AdamW over `param_groups(model)`; call `apply_freezing` first."""
     cfg = model.cfg
-    return torch.optim.AdamW(param_groups(model), lr=cfg.lr, betas=(0.9, 0.999), eps=1e-8,
-                             weight_decay=cfg.weight_decay)  # fmt: skip
+    return torch.optim.AdamW(
+        param_groups(model), lr=cfg.lr, betas=(0.9, 0.999), eps=1e-8, weight_decay=cfg.weight_decay
+    )
 
 
 def cosine_schedule(
@@ -310,8 +317,10 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
     # The image encoder sees all frames of the window at once; everything after it is causal in time.
     if batch.features is not None:  # precomputed by the frozen encoder (EncoderFeatureCache)
         if any(param.requires_grad for param in model.vision.parameters()):
-            raise ValueError("features: precomputed encoder output given, but the image encoder trains "
-                             "(vision.trainable_blocks > 0); give images")  # fmt: skip
+            raise ValueError(
+                "features: precomputed encoder output given, but the image encoder trains "
+                "(vision.trainable_blocks > 0); give images"
+            )
         features = batch.features  # [b, t, v, 1+p, W]
     else:
         parts = []
@@ -343,9 +352,14 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
         memory = bank.read()
         with kept_attention_weights(attended):
             out = model.sparse_state(
-                model.representation, tokens[:, t].reshape(b * v, p, c), prompt_tokens, prompt_mask, *memory,
-                *geometry, return_fused=token_head is not None,
-            )  # fmt: skip  # [b, v*q, c], [b, v] (, Z_f [b, v, p, c])
+                model.representation,
+                tokens[:, t].reshape(b * v, p, c),
+                prompt_tokens,
+                prompt_mask,
+                *memory,
+                *geometry,
+                return_fused=token_head is not None,
+            )  # [b, v*q, c], [b, v] (, Z_f [b, v, p, c])
             if attended:  # head 0 of every decoder layer, the K_q query rows (not the presence query's)
                 rows = [attn.weights[:, 0, : cfg.num_queries] for attn in attended]  # each [b*v, q, p]
                 attention.append(torch.cat(rows, dim=1).reshape(b, v, -1, p))  # [b, v, layers*q, p]
@@ -371,10 +385,11 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
             ema = model.ema_pathway
             ema_tokens = ema.project(features[:, k + 1 :].flatten(0, 2)).reshape(b, steps - 1, v * p, c)
             targets = [
-                model.sparse_state(ema, ema_tokens[:, i].reshape(b * v, p, c), prompt_tokens, prompt_mask,
-                                   *memories[i + 1], *geometry)[0]
+                model.sparse_state(
+                    ema, ema_tokens[:, i].reshape(b * v, p, c), prompt_tokens, prompt_mask, *memories[i + 1], *geometry
+                )[0]
                 for i in range(steps - 1)
-            ]  # fmt: skip  # memories[i + 1]: the memory the online model saw at that next frame
+            ]  # memories[i + 1]: the memory the online model saw at that next frame
         wm_target = torch.stack(targets, dim=1).flatten(0, 1)  # [b*(steps-1), v*q, c]
 
     return uss_loss(

@@ -50,9 +50,14 @@ class CommandAgreement:
         for i, axis in enumerate(AXES):
             a, b = ours[:, i], theirs[:, i]
             corr = float(np.corrcoef(a, b)[0, 1]) if a.std() > 1e-9 and b.std() > 1e-9 else None
-            out[axis] = {"policy_mean": float(a.mean()), "teacher_mean": float(b.mean()),
-                         "policy_mean_abs": float(np.abs(a).mean()), "teacher_mean_abs": float(np.abs(b).mean()),
-                         "mean_abs_diff": float(np.abs(a - b).mean()), "corr": corr}  # fmt: skip
+            out[axis] = {
+                "policy_mean": float(a.mean()),
+                "teacher_mean": float(b.mean()),
+                "policy_mean_abs": float(np.abs(a).mean()),
+                "teacher_mean_abs": float(np.abs(b).mean()),
+                "mean_abs_diff": float(np.abs(a - b).mean()),
+                "corr": corr,
+            }
         return out
 
     def format(self) -> str:
@@ -67,7 +72,9 @@ class CommandAgreement:
         units = {"vx": "m/s", "vy": "m/s", "yaw_rate": "rad/s"}
         for axis, s in self.summary().items():
             corr = "—" if s["corr"] is None else f"{s['corr']:.2f}"
-            lines.append(f"| {axis} ({units[axis]}) | {s['policy_mean']:.3f} | {s['teacher_mean']:.3f} "
-                         f"| {s['policy_mean_abs']:.3f} | {s['teacher_mean_abs']:.3f} "
-                         f"| {s['mean_abs_diff']:.3f} | {corr} |")  # fmt: skip
+            lines.append(
+                f"| {axis} ({units[axis]}) | {s['policy_mean']:.3f} | {s['teacher_mean']:.3f} "
+                f"| {s['policy_mean_abs']:.3f} | {s['teacher_mean_abs']:.3f} "
+                f"| {s['mean_abs_diff']:.3f} | {corr} |"
+            )
         return "\n".join(lines) + "\n"

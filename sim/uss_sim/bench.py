@@ -41,8 +41,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=300)
     args = p.parse_args(argv)
     rate = measure(args.views, args.image_size, args.steps)
-    print(f"{args.views} views at {args.image_size} px + segmentation + simulation: {rate:.1f} steps/s "
-          f"({1000 / rate:.2f} ms/step)")
+    print(
+        f"{args.views} views at {args.image_size} px + segmentation + simulation: {rate:.1f} steps/s "
+        f"({1000 / rate:.2f} ms/step)"
+    )
     return 0
 
 

@@ -72,8 +72,12 @@ def record_episode(
         "format_version": FORMAT_VERSION,
         "seed": int(seed),
         "split": split,
-        "scene": {"seed": spec.scene.seed, "kind": spec.scene.kind, "width_m": spec.scene.width,
-                  "depth_m": spec.scene.depth},
+        "scene": {
+            "seed": spec.scene.seed,
+            "kind": spec.scene.kind,
+            "width_m": spec.scene.width,
+            "depth_m": spec.scene.depth,
+        },
         "instruction": spec.instruction,
         "people": [asdict(q.appearance) for q in spec.people],
         "twin": spec.twin,
@@ -129,8 +133,15 @@ def episode_path(out_dir: str | Path, split: str, seed: int) -> Path:
     return Path(out_dir) / f"{split}_{seed:06d}.npz"
 
 
-def generate(out_dir: str | Path, split: str, seeds: list[int], views: int = 3, image_size: int = 128,
-             max_steps: int = MAX_STEPS, noise: float = 0.0) -> list[Path]:
+def generate(
+    out_dir: str | Path,
+    split: str,
+    seeds: list[int],
+    views: int = 3,
+    image_size: int = 128,
+    max_steps: int = MAX_STEPS,
+    noise: float = 0.0,
+) -> list[Path]:
     """Write the episodes of `seeds` (one process; `dataset_cli` spreads seeds over workers)."""
     robot = SimRobot(views=views, image_size=image_size, max_steps=max_steps)
     paths = []

@@ -38,8 +38,11 @@ def _one(seed: int) -> tuple[int, str, int, str]:
 
 
 def _write_index(out: Path, split: str, cfg: dict, rows: list[tuple[int, str, int, str]]) -> None:
-    index = {"format_version": FORMAT_VERSION, **cfg, "episodes": [
-        {"seed": s, "file": f, "steps": n, "outcome": o} for s, f, n, o in sorted(rows)]}  # fmt: skip
+    index = {
+        "format_version": FORMAT_VERSION,
+        **cfg,
+        "episodes": [{"seed": s, "file": f, "steps": n, "outcome": o} for s, f, n, o in sorted(rows)],
+    }
     path = out / f"index_{split}.json"
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(index, indent=1))
@@ -55,14 +58,16 @@ def _done_rows(out: Path, split: str, cfg: dict) -> list[tuple[int, str, int, st
     keys = [k for k in cfg if k != "out"]  # the same folder may be named by another path
     settings = {k: index.get(k) for k in keys}
     if index.get("format_version") != FORMAT_VERSION or settings != {k: cfg[k] for k in keys}:
-        raise SystemExit(f"uss-sim-data: error: {path} was written with other settings ({settings}); "
-                         f"use another --out or remove it")  # fmt: skip
+        raise SystemExit(
+            f"uss-sim-data: error: {path} was written with other settings ({settings}); use another --out or remove it"
+        )
     return [(r["seed"], r["file"], r["steps"], r["outcome"]) for r in index["episodes"] if (out / r["file"]).is_file()]
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="uss-sim-data", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="uss-sim-data", description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--split", choices=SPLITS, default="dt")
     p.add_argument("--episodes", type=int, default=100)
@@ -70,15 +75,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--views", type=int, choices=(1, 3), default=3)
     p.add_argument("--image-size", type=int, default=128, help="render size, pixels (the model's input size)")
     p.add_argument("--max-steps", type=int, default=MAX_STEPS, help="episode cap, 0.1 s steps")
-    p.add_argument("--noise", type=float, default=0.3, help="command noise on the executed action (labels stay "
-                   "the teacher's), as a multiple of (0.25 m/s, 0.15 m/s, 0.3 rad/s)")
+    p.add_argument(
+        "--noise",
+        type=float,
+        default=0.3,
+        help="command noise on the executed action (labels stay "
+        "the teacher's), as a multiple of (0.25 m/s, 0.15 m/s, 0.3 rad/s)",
+    )
     p.add_argument("--workers", type=int, default=1, help="processes (each renders on one core)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (logs of long runs)")
     args = p.parse_args(argv)
     if args.episodes < 1 or args.seed < 0 or args.workers < 1 or args.noise < 0:
         p.error("--episodes and --workers must be >= 1, --seed and --noise >= 0")
-    cfg = {"split": args.split, "views": args.views, "image_size": args.image_size, "max_steps": args.max_steps,
-           "noise": args.noise, "out": str(args.out)}
+    cfg = {
+        "split": args.split,
+        "views": args.views,
+        "image_size": args.image_size,
+        "max_steps": args.max_steps,
+        "noise": args.noise,
+        "out": str(args.out),
+    }
     args.out.mkdir(parents=True, exist_ok=True)
     rows = _done_rows(args.out, args.split, cfg)
     done = {r[0] for r in rows}
@@ -106,8 +122,10 @@ def main(argv: list[str] | None = None) -> int:
             pool.join()
     _write_index(args.out, args.split, cfg, rows)
     dt = time.perf_counter() - t0
-    print(f"wrote {len(seeds)} episodes, {steps} steps in {dt:.0f} s ({steps / max(dt, 1e-9):.0f} steps/s) to "
-          f"{args.out} ({len(rows)} listed in index_{args.split}.json)")  # fmt: skip
+    print(
+        f"wrote {len(seeds)} episodes, {steps} steps in {dt:.0f} s ({steps / max(dt, 1e-9):.0f} steps/s) to "
+        f"{args.out} ({len(rows)} listed in index_{args.split}.json)"
+    )
     return 0
 
 

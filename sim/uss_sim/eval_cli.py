@@ -51,24 +51,43 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--token", default=None, help="bearer token of the server, if it needs one")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for a server reply")
-    p.add_argument("--teacher-sees", choices=TEACHER_SEES, default="everything",
-                   help="with --policy teacher, what it knows of the target: everything (privileged), only what "
-                        "some camera shows, or only what the front camera shows (see --teacher-unseen). Measures "
-                        "what a model's perception costs")  # fmt: skip
-    p.add_argument("--teacher-aim-scale", type=float, default=1.0,
-                   help="with --policy teacher, multiply the bearing of its last waypoint (the yaw rate's source) "
-                        "by this (e.g. 0.33: a model that turns a third as much)")  # fmt: skip
-    p.add_argument("--teacher-aim-noise", type=float, default=0.0,
-                   help="with --policy teacher, add Gaussian noise of this standard deviation (radians) to that "
-                        "bearing, drawn each step")  # fmt: skip
-    p.add_argument("--teacher-unseen", choices=TEACHER_UNSEEN, default="repeat",
-                   help="with --teacher-sees cameras|front, what it does while they miss the target: repeat its "
-                        "last command, or stop and turn on the spot at the yaw-rate limit the way it last "
-                        "turned")  # fmt: skip
+    p.add_argument(
+        "--teacher-sees",
+        choices=TEACHER_SEES,
+        default="everything",
+        help="with --policy teacher, what it knows of the target: everything (privileged), only what "
+        "some camera shows, or only what the front camera shows (see --teacher-unseen). Measures "
+        "what a model's perception costs",
+    )
+    p.add_argument(
+        "--teacher-aim-scale",
+        type=float,
+        default=1.0,
+        help="with --policy teacher, multiply the bearing of its last waypoint (the yaw rate's source) "
+        "by this (e.g. 0.33: a model that turns a third as much)",
+    )
+    p.add_argument(
+        "--teacher-aim-noise",
+        type=float,
+        default=0.0,
+        help="with --policy teacher, add Gaussian noise of this standard deviation (radians) to that "
+        "bearing, drawn each step",
+    )
+    p.add_argument(
+        "--teacher-unseen",
+        choices=TEACHER_UNSEEN,
+        default="repeat",
+        help="with --teacher-sees cameras|front, what it does while they miss the target: repeat its "
+        "last command, or stop and turn on the spot at the yaw-rate limit the way it last "
+        "turned",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--compare-teacher", action="store_true",
-                   help="at every step also plan with the teacher and report how the policy's commands differ "
-                        "(per axis: means, mean absolute difference, correlation)")  # fmt: skip
+    p.add_argument(
+        "--compare-teacher",
+        action="store_true",
+        help="at every step also plan with the teacher and report how the policy's commands differ "
+        "(per axis: means, mean absolute difference, correlation)",
+    )
     return p
 
 
@@ -88,14 +107,21 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--video must end in .mp4 or .gif, got {args.video!r}")
     if policy_name == "csrt" and args.prompt == "text":
         parser.error("--policy csrt needs a spatial prompt (box, point or mask): CSRT starts from a box")
-    degraded = (args.teacher_sees != "everything" or args.teacher_aim_scale != 1.0 or args.teacher_aim_noise != 0.0
-                or args.teacher_unseen != "repeat")  # fmt: skip
+    degraded = (
+        args.teacher_sees != "everything"
+        or args.teacher_aim_scale != 1.0
+        or args.teacher_aim_noise != 0.0
+        or args.teacher_unseen != "repeat"
+    )
     if degraded and policy_name != "teacher":
-        parser.error("--teacher-sees, --teacher-aim-scale, --teacher-aim-noise and --teacher-unseen are for "
-                     "--policy teacher")  # fmt: skip
+        parser.error(
+            "--teacher-sees, --teacher-aim-scale, --teacher-aim-noise and --teacher-unseen are for --policy teacher"
+        )
     if args.teacher_unseen != "repeat" and args.teacher_sees == "everything":
-        parser.error("--teacher-unseen needs --teacher-sees cameras or front (a teacher that sees everything never "
-                     "loses the target)")  # fmt: skip
+        parser.error(
+            "--teacher-unseen needs --teacher-sees cameras or front (a teacher that sees everything never "
+            "loses the target)"
+        )
     if args.split == "at" and args.prompt != "text":
         print(
             "uss-eval: note: AT is meant for text prompts (a spatial prompt already grounds the twin)", file=sys.stderr
@@ -105,7 +131,9 @@ def main(argv: list[str] | None = None) -> int:
             policy = make_policy(policy_name, url=args.server, timeout=args.timeout, token=args.token)
         elif policy_name == "teacher":
             policy = TeacherPolicy(
-                sees=args.teacher_sees, aim_scale=args.teacher_aim_scale, aim_noise=args.teacher_aim_noise,
+                sees=args.teacher_sees,
+                aim_scale=args.teacher_aim_scale,
+                aim_noise=args.teacher_aim_noise,
                 unseen=args.teacher_unseen,
             )
         else:
@@ -124,9 +152,16 @@ def main(argv: list[str] | None = None) -> int:
     agreement = CommandAgreement() if args.compare_teacher else None
     try:
         results = run_split(
-            robot, policy, args.split, args.prompt, args.episodes, args.seed, args.video,
-            progress=not args.no_progress, agreement=agreement,
-        )  # fmt: skip
+            robot,
+            policy,
+            args.split,
+            args.prompt,
+            args.episodes,
+            args.seed,
+            args.video,
+            progress=not args.no_progress,
+            agreement=agreement,
+        )
     except (OSError, TimeoutError) as exc:
         print(f"uss-eval: error: cannot reach the server at {args.server}: {exc}", file=sys.stderr)
         return 2

@@ -21,6 +21,7 @@ from uss_serve import model_config as mc
 DEFAULT_HFOV = mc.DEFAULT_HFOV
 VIEW_NAMES = ("front", "left", "right")
 
+
 def wrap_angle(a):
     """Angle(s) in radians wrapped into [-pi, pi); floats and numpy arrays alike."""
     return (a + math.pi) % (2 * math.pi) - math.pi

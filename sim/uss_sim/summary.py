@@ -82,8 +82,10 @@ def pool(args: list[str]) -> list[Cell]:
             for e in report["episodes"]:
                 result = _episode(path, e)
                 if result.seed in cell:
-                    raise ValueError(f"{path}: episode seed {result.seed} of {'/'.join(key)} is already pooled "
-                                     "from another report (the same episode twice is not a bigger sample)")
+                    raise ValueError(
+                        f"{path}: episode seed {result.seed} of {'/'.join(key)} is already pooled "
+                        "from another report (the same episode twice is not a bigger sample)"
+                    )
                 cell[result.seed] = result
     cells = [
         Cell(*key, aggregate(list(results.values())), (min(results), max(results)), files[key])
@@ -100,8 +102,10 @@ def table(cells: list[Cell]) -> str:
     ]
     for c in cells:
         m = c.metrics
-        lines.append(f"| {c.label} | {c.split} | {c.prompt} | {m.episodes} | {c.seeds[0]}-{c.seeds[1]} | {m.sr:.1f} | "
-                     f"{m.sr_ci95[0]:.0f}-{m.sr_ci95[1]:.0f} | {m.tr:.1f} | {m.cr:.1f} |")  # fmt: skip
+        lines.append(
+            f"| {c.label} | {c.split} | {c.prompt} | {m.episodes} | {c.seeds[0]}-{c.seeds[1]} | {m.sr:.1f} | "
+            f"{m.sr_ci95[0]:.0f}-{m.sr_ci95[1]:.0f} | {m.tr:.1f} | {m.cr:.1f} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -116,8 +120,9 @@ def plot(cells: list[Cell], path: str | Path, title: str = "") -> Path:
         raise ValueError("--plot needs matplotlib (pip install matplotlib)") from None
     splits = list(dict.fromkeys(c.split for c in cells))
     columns = max(sum(c.split == split for c in cells) for split in splits)
-    fig, axes = plt.subplots(1, len(splits), figsize=(1.5 + 0.7 * max(columns, 3) * len(splits), 4.2),
-                             squeeze=False, sharey=True)  # fmt: skip
+    fig, axes = plt.subplots(
+        1, len(splits), figsize=(1.5 + 0.7 * max(columns, 3) * len(splits), 4.2), squeeze=False, sharey=True
+    )
     for ax, split in zip(axes[0], splits, strict=True):
         row = [c for c in cells if c.split == split]
         x = range(len(row))
@@ -147,11 +152,16 @@ def build_parser() -> argparse.ArgumentParser:
         description="Pool uss-eval JSON reports (run in blocks of seeds) into one row per label, split and prompt: "
         "SR with its Wilson 95% interval, step-weighted TR, CR.",
     )
-    p.add_argument("reports", nargs="+", metavar="[LABEL=]REPORT.json",
-                   help="uss-eval reports; a glob is expanded; the label defaults to the report's policy")  # fmt: skip
+    p.add_argument(
+        "reports",
+        nargs="+",
+        metavar="[LABEL=]REPORT.json",
+        help="uss-eval reports; a glob is expanded; the label defaults to the report's policy",
+    )
     p.add_argument("--out", default=None, help="also write the table to OUT.md and the cells to OUT.json")
-    p.add_argument("--plot", default=None,
-                   help="write a PNG: SR with its interval and TR per cell, one panel per split")
+    p.add_argument(
+        "--plot", default=None, help="write a PNG: SR with its interval and TR per cell, one panel per split"
+    )
     p.add_argument("--title", default="", help="title of the plot")
     return p
 
@@ -171,11 +181,22 @@ def main(argv: list[str] | None = None) -> int:
         md, js = report_paths(args.out)
         md.parent.mkdir(parents=True, exist_ok=True)
         md.write_text(text)
-        rows = [{"label": c.label, "split": c.split, "prompt": c.prompt, "episodes": c.metrics.episodes,
-                 "seeds": list(c.seeds), "reports": c.files, "SR": round(c.metrics.sr / 100, 3),
-                 "SR_ci95": [round(v / 100, 3) for v in c.metrics.sr_ci95], "TR": round(c.metrics.tr / 100, 3),
-                 "CR": round(c.metrics.cr / 100, 3), "outcomes": {k: v for k, v in c.metrics.outcomes.items() if v}}
-                for c in cells]  # fmt: skip
+        rows = [
+            {
+                "label": c.label,
+                "split": c.split,
+                "prompt": c.prompt,
+                "episodes": c.metrics.episodes,
+                "seeds": list(c.seeds),
+                "reports": c.files,
+                "SR": round(c.metrics.sr / 100, 3),
+                "SR_ci95": [round(v / 100, 3) for v in c.metrics.sr_ci95],
+                "TR": round(c.metrics.tr / 100, 3),
+                "CR": round(c.metrics.cr / 100, 3),
+                "outcomes": {k: v for k, v in c.metrics.outcomes.items() if v},
+            }
+            for c in cells
+        ]
         js.write_text(json.dumps(rows, indent=1))
     return 0
 
