@@ -21,34 +21,27 @@ from uss_export.checkpoints import load_training_checkpoint
 from uss_export.data import EpisodeStore, WindowSampler
 from uss_export.feature_cache import EncoderFeatureCache
 from uss_export.model import USS
-from uss_export.training import apply_freezing, build_optimizer, train_step
+from uss_export.optimisation import apply_freezing, build_optimizer, train_step
+from uss_export.recipe import DEFAULT_RECIPE, get_recipe
 
-from uss_serve.model_config import VisionConfig, get_config
+from uss_serve.model_config import get_config
 
 
-def recipe_model(checkpoint: Path | None) -> USS:
+def recipe_model(checkpoint: Path | None) -> tuple[USS, float]:
+    """The model a training stage of the default recipe steps (from a checkpoint, or freshly initialised), with
+    its encoder frozen as the recipe freezes it; and the recipe's planner learning rate."""
+    recipe = get_recipe(DEFAULT_RECIPE)
     if checkpoint is not None:
         ckpt = load_training_checkpoint(checkpoint)
-        model = USS(ckpt.config)
+        model = USS(ckpt.config, ckpt.objective)
         model.load_state_dict(ckpt.model_state)
     else:
-        cfg = get_config("tiny")
-        vision = VisionConfig(**{**cfg.vision.__dict__, "trainable_blocks": 0})
-        cfg = cfg.replace(
-            vision=vision,
-            memory_length=4,
-            planner_init="xavier",
-            lambda_token=1.0,
-            petr_on_tokens=True,
-            lambda_attn=0.5,
-            lambda_pos=1.0,
-        )
         torch.manual_seed(0)
-        model = USS(cfg)
-    apply_freezing(model)
+        model = USS(get_config(recipe.model), recipe.objective, recipe.optimiser.planner_init)
+    apply_freezing(model, recipe.optimiser.trainable_vision_blocks)
     if any(p.requires_grad for p in model.vision.parameters()):
         raise SystemExit("bench_train_step: the checkpoint trains its encoder; the cache applies to a frozen one")
-    return model
+    return model, recipe.base.lr
 
 
 def main() -> None:
@@ -59,8 +52,8 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    model = recipe_model(args.checkpoint)
-    optimizer = build_optimizer(model)
+    model, lr = recipe_model(args.checkpoint)
+    optimizer = build_optimizer(model, lr, get_recipe(DEFAULT_RECIPE).optimiser)
     with tempfile.TemporaryDirectory() as cache_dir:
         store = EpisodeStore([args.data], Path(cache_dir))
         sampler = WindowSampler(store, model.cfg, loss_steps=4, batch_size=6, context_frames=4)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 from uss_export.losses import (
+    LossInputs,
     presence_loss,
     target_attention_loss,
     target_position_loss,
@@ -16,6 +17,16 @@ from uss_export.losses import (
     waypoint_loss,
     world_model_loss,
 )
+from uss_export.recipe import Objective
+
+PAPER = Objective()  # lambda_pres 0.05, lambda_wm 0.2, SmoothL1 beta 1
+
+
+def plain_inputs(batch: int = 1, **optional) -> LossInputs:
+    """L_wp = 1 (all-ones error over [b, 2, 2]) and L_pres = log 2 (logits 0, every view visible)."""
+    return LossInputs(
+        torch.zeros(batch, 2, 2), torch.ones(batch, 2, 2), torch.zeros(batch, 3), torch.ones(batch, 3), **optional
+    )
 
 
 def test_waypoint_loss_is_l1_over_2m_then_batch_mean() -> None:
@@ -26,24 +37,6 @@ def test_waypoint_loss_is_l1_over_2m_then_batch_mean() -> None:
     m = 5
     pred, target = torch.zeros(1, m, 2), torch.full((1, m, 2), 0.3)
     assert waypoint_loss(pred, target).item() == pytest.approx(0.3)  # 10 * 0.3 / (2 * 5)
-    # a uniform error keeps its value under any control weight (the weights have mean 1)
-    assert waypoint_loss(pred, target, control_weight=3.0).item() == pytest.approx(0.3)
-
-
-def test_control_weight_weighs_the_first_and_last_waypoint() -> None:
-    m = 5
-    target = torch.zeros(1, m, 2)
-    first, middle = target.clone(), target.clone()
-    first[0, 0, 0] = 1.0  # an error of 1 m on w_0.x only
-    middle[0, 2, 0] = 1.0  # the same error on a waypoint the velocity rule does not read
-    # weights (3, 1, 1, 1, 3) scaled by 5 / 9: w_0 counts 15/9, w_2 5/9, each / (2 * 5)
-    assert waypoint_loss(first, target, control_weight=3.0).item() == pytest.approx(15 / 9 / 10)
-    assert waypoint_loss(middle, target, control_weight=3.0).item() == pytest.approx(5 / 9 / 10)
-    last = target.clone()
-    last[0, -1, 1] = 1.0
-    assert waypoint_loss(last, target, 3.0).item() == pytest.approx(waypoint_loss(first, target, 3.0).item())
-    with pytest.raises(ValueError, match="control_weight: expected > 0"):
-        waypoint_loss(first, target, control_weight=0.0)
 
 
 def test_presence_loss_is_binary_cross_entropy_mean_over_views() -> None:
@@ -53,9 +46,6 @@ def test_presence_loss_is_binary_cross_entropy_mean_over_views() -> None:
     want = (math.log(2.0) + math.log(1 + math.e**2) + math.log(1 + math.e)) / 3
     assert presence_loss(logits, visible).item() == pytest.approx(want, rel=1e-6)
     assert presence_loss(logits, visible.float()).item() == pytest.approx(want, rel=1e-6)
-    # pos_weight weighs only the visible views' terms (the first and the last)
-    weighted = (4 * math.log(2.0) + math.log(1 + math.e**2) + 4 * math.log(1 + math.e)) / 3
-    assert presence_loss(logits, visible, pos_weight=4.0).item() == pytest.approx(weighted, rel=1e-6)
 
 
 def _layer_norm(x: np.ndarray, eps: float = 1e-5) -> np.ndarray:
@@ -92,10 +82,8 @@ def test_world_model_loss_stops_the_gradient_at_the_target() -> None:
 
 
 def test_total_is_the_weighted_sum_and_terms_are_returned() -> None:
-    wp = (torch.zeros(1, 2, 2), torch.ones(1, 2, 2))  # L_wp = 4 / 4 = 1
-    pres = (torch.zeros(1, 3), torch.ones(1, 3))  # L_pres = log 2
     wm = (torch.tensor([[[0.0, 2.0]]]), torch.tensor([[[2.0, 0.0]]]))  # L_wm = 2 / sqrt(1 + eps) - 0.5
-    terms = uss_loss(*wp, *pres, *wm, lambda_pres=0.05, lambda_wm=0.2, beta=1.0)
+    terms = uss_loss(plain_inputs(wm_pred=wm[0], wm_target=wm[1]), PAPER)
     l_wm = 2 / math.sqrt(1 + 1e-5) - 0.5
     assert terms.waypoint.item() == pytest.approx(1.0)
     assert terms.presence.item() == pytest.approx(math.log(2))
@@ -103,7 +91,7 @@ def test_total_is_the_weighted_sum_and_terms_are_returned() -> None:
     assert terms.total.item() == pytest.approx(1.0 + 0.05 * math.log(2) + 0.2 * l_wm, rel=1e-6)
     assert set(terms.as_floats()) == {"total", "waypoint", "presence", "world_model", "token", "attention", "position"}
     assert terms.token.item() == 0.0  # the paper's objective: no auxiliary term
-    no_wm = uss_loss(*wp, *pres, None, None, lambda_pres=0.05, lambda_wm=0.2, beta=1.0)
+    no_wm = uss_loss(plain_inputs(), PAPER)
     assert no_wm.world_model.item() == 0.0
     assert no_wm.total.item() == pytest.approx(1.0 + 0.05 * math.log(2), rel=1e-6)
 
@@ -116,17 +104,7 @@ def test_mismatched_shapes_name_the_term() -> None:
     with pytest.raises(ValueError, match="world model state"):
         world_model_loss(torch.zeros(1, 30, 8), torch.zeros(1, 20, 8), 1.0)
     with pytest.raises(ValueError, match="wm_pred, wm_target"):
-        uss_loss(
-            torch.zeros(1, 2, 2),
-            torch.zeros(1, 2, 2),
-            torch.zeros(1, 3),
-            torch.zeros(1, 3),
-            torch.zeros(1, 2, 4),
-            None,
-            0.05,
-            0.2,
-            1.0,
-        )
+        uss_loss(plain_inputs(wm_pred=torch.zeros(1, 2, 4)), PAPER)
 
 
 def test_token_term_is_soft_bce_and_joins_the_total_with_its_weight() -> None:
@@ -134,12 +112,12 @@ def test_token_term_is_soft_bce_and_joins_the_total_with_its_weight() -> None:
     cover = torch.tensor([[[0.5, 1.0, 0.0]]])
     want = torch.nn.functional.binary_cross_entropy_with_logits(logits, cover)
     assert target_token_loss(logits, cover).item() == pytest.approx(want.item())
-    wp, pres = (torch.zeros(1, 2, 2), torch.ones(1, 2, 2)), (torch.zeros(1, 3), torch.ones(1, 3))
-    terms = uss_loss(*wp, *pres, None, None, 0.05, 0.2, 1.0, logits, cover, lambda_token=0.5)
+    objective = Objective(lambda_token=0.5)
+    terms = uss_loss(plain_inputs(token_logits=logits, token_cover=cover), objective)
     assert terms.token.item() == pytest.approx(want.item())
     assert terms.total.item() == pytest.approx(1.0 + 0.05 * math.log(2) + 0.5 * want.item(), rel=1e-6)
     with pytest.raises(ValueError, match="token_cover"):
-        uss_loss(*wp, *pres, None, None, 0.05, 0.2, 1.0, logits, None, lambda_token=0.5)
+        uss_loss(plain_inputs(token_logits=logits), objective)
     with pytest.raises(ValueError, match="target tokens"):
         target_token_loss(logits, cover[..., :2])
 
@@ -155,12 +133,12 @@ def test_attention_term_is_kl_to_the_normalised_cover_over_views_that_see_the_ta
     away = torch.tensor([0.0, 0.0, 0.5, 0.5]).expand(1, 2, 2, 4)  # all weight where the target is not
     assert target_attention_loss(away, cover).item() > 10
     assert target_attention_loss(uniform, torch.zeros(1, 2, 4)).item() == 0.0  # no view sees it: no term
-    wp, pres = (torch.zeros(1, 2, 2), torch.ones(1, 2, 2)), (torch.zeros(1, 3), torch.ones(1, 3))
-    terms = uss_loss(*wp, *pres, None, None, 0.05, 0.2, 1.0, None, cover, attention_weights=uniform, lambda_attn=0.5)
+    objective = Objective(lambda_attn=0.5)
+    terms = uss_loss(plain_inputs(token_cover=cover, attention_weights=uniform), objective)
     assert terms.attention.item() == pytest.approx(want, rel=1e-6) and terms.token.item() == 0.0
     assert terms.total.item() == pytest.approx(1.0 + 0.05 * math.log(2) + 0.5 * want, rel=1e-6)
     with pytest.raises(ValueError, match="token_cover"):
-        uss_loss(*wp, *pres, None, None, 0.05, 0.2, 1.0, None, None, attention_weights=uniform, lambda_attn=0.5)
+        uss_loss(plain_inputs(attention_weights=uniform), objective)
     with pytest.raises(ValueError, match="do not match"):
         target_attention_loss(uniform[..., :3], cover)
 
@@ -172,14 +150,13 @@ def test_position_term_counts_only_samples_that_see_the_target() -> None:
     want = (0.5 * 0.5**2 + (2.0 - 0.5)) / 4  # SmoothL1 beta 1: 0.5 -> 0.125, 2.0 -> 1.5; mean over 2 x 2 values
     assert target_position_loss(pred, target, seen, beta=1.0).item() == pytest.approx(want)
     assert target_position_loss(pred, target, torch.zeros(3, dtype=torch.bool), beta=1.0).item() == 0.0
-    wp, pres = (torch.zeros(3, 2, 2), torch.ones(3, 2, 2)), torch.zeros(3, 2)
     visible = torch.tensor([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
-    terms = uss_loss(
-        *wp, pres, visible, None, None, 0.05, 0.2, 1.0, position=pred, position_target=target, lambda_pos=2.0
-    )
+    wp = (torch.zeros(3, 2, 2), torch.ones(3, 2, 2))
+    objective = Objective(lambda_pos=2.0)
+    terms = uss_loss(LossInputs(*wp, torch.zeros(3, 2), visible, position=pred, position_target=target), objective)
     assert terms.position.item() == pytest.approx(want)
     assert terms.total.item() == pytest.approx(1.0 + 0.05 * math.log(2) + 2.0 * want, rel=1e-6)
     with pytest.raises(ValueError, match="position, position_target"):
-        uss_loss(*wp, pres, visible, None, None, 0.05, 0.2, 1.0, position=pred, lambda_pos=2.0)
+        uss_loss(LossInputs(*wp, torch.zeros(3, 2), visible, position=pred), objective)
     with pytest.raises(ValueError, match="seen"):
         target_position_loss(pred, target, seen[:2], beta=1.0)

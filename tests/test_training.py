@@ -5,21 +5,23 @@ A config smaller than `tiny` (64 px, 2-block encoder, 64-wide planner) keeps eve
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import pytest
 import torch
-from uss_export import training as tr
 from uss_export.losses import presence_loss, waypoint_loss
 from uss_export.model import USS
+from uss_export.optimisation import apply_freezing, build_optimizer, cosine_schedule, param_groups, train_step
 from uss_export.prompts import pad_prompt, roi_align_tokens
+from uss_export.recipe import Objective, Optimiser
+from uss_export.torch_memory_bank import TorchMemoryBank
+from uss_export.window_objective import window_loss
 
 from uss_serve import model_config as mc
 
 SMALL = mc.get_config("tiny").replace(
     name="small",
-    vision=mc.VisionConfig(image_size=64, patch_size=16, width=64, layers=2, heads=2, trainable_blocks=1),
+    vision=mc.VisionConfig(image_size=64, patch_size=16, width=64, layers=2, heads=2),
     text=mc.TextConfig(width=32, layers=1, heads=2, output_dim=32),
     dim=64,
     prompt_dim=64,
@@ -34,15 +36,17 @@ SMALL = mc.get_config("tiny").replace(
     depth_bins=8,
     mask_channels=4,
     point_box_px=20.0,
-    lr=3e-4,
 )
+PAPER = Objective()  # the paper's three terms, world model included
+OPTIMISER = Optimiser()  # appendix B: one trainable encoder block, backbone at 0.1 x lr
+LR = 3e-4
 WINDOW = 3
 
 
-def build(cfg: mc.USSConfig = SMALL) -> USS:
+def build(cfg: mc.USSConfig = SMALL, objective: Objective = PAPER, blocks: int = 1) -> USS:
     torch.manual_seed(0)
-    model = USS(cfg)
-    tr.apply_freezing(model)
+    model = USS(cfg, objective)
+    apply_freezing(model, blocks)
     return model
 
 
@@ -81,8 +85,8 @@ def make_batch(cfg: mc.USSConfig, prompt_type: str = "box", b: int = 2, t: int =
 
 @pytest.mark.parametrize("blocks", [1, 2])
 def test_freezing_keeps_only_the_last_vision_blocks_trainable(blocks: int) -> None:
-    cfg = SMALL.replace(vision=dataclasses.replace(SMALL.vision, trainable_blocks=blocks))
-    model = build(cfg)
+    cfg = SMALL
+    model = build(cfg, blocks=blocks)
     assert not any(p.requires_grad for p in model.text.parameters())
     assert not any(p.requires_grad for p in model.ema_pathway.parameters())
     layers = cfg.vision.layers
@@ -91,17 +95,17 @@ def test_freezing_keeps_only_the_last_vision_blocks_trainable(blocks: int) -> No
         assert p.requires_grad == (index >= layers - blocks), name
     for part in (model.representation, model.prompts, model.waypoint_head, model.world_model):
         assert all(p.requires_grad for p in part.parameters())
-    with pytest.raises(ValueError, match="trainable_blocks"):
-        tr.apply_freezing(USS(SMALL.replace(vision=dataclasses.replace(SMALL.vision, trainable_blocks=3))))
+    with pytest.raises(ValueError, match="trainable_vision_blocks"):
+        apply_freezing(USS(SMALL), 3)
 
 
 def test_param_groups_split_backbone_lr_and_weight_decay() -> None:
     model = build()
-    groups = {g["name"]: g for g in tr.param_groups(model)}
+    groups = {g["name"]: g for g in param_groups(model, LR, OPTIMISER)}
     assert set(groups) == {"backbone/decay", "backbone/no_decay", "planner/decay", "planner/no_decay"}
     for name, g in groups.items():
-        assert g["lr"] == pytest.approx(SMALL.lr * (SMALL.backbone_lr_mult if name.startswith("backbone") else 1))
-        assert g["weight_decay"] == (SMALL.weight_decay if name.endswith("/decay") else 0.0)
+        assert g["lr"] == pytest.approx(LR * (OPTIMISER.backbone_lr_mult if name.startswith("backbone") else 1))
+        assert g["weight_decay"] == (OPTIMISER.weight_decay if name.endswith("/decay") else 0.0)
     names = [n for g in groups.values() for n in g["param_names"]]
     trainable = [n for n, p in model.named_parameters() if p.requires_grad]
     assert sorted(names) == sorted(trainable)  # every trainable parameter exactly once, nothing frozen
@@ -125,21 +129,21 @@ def test_param_groups_split_backbone_lr_and_weight_decay() -> None:
 
 def test_cosine_schedule_with_warmup_keeps_the_backbone_ratio() -> None:
     model = build()
-    optimizer = tr.build_optimizer(model)
+    optimizer = build_optimizer(model, LR, OPTIMISER)
     assert optimizer.defaults["betas"] == (0.9, 0.999) and optimizer.defaults["eps"] == 1e-8
-    scheduler = tr.cosine_schedule(optimizer, total_steps=10, warmup_steps=2)
+    scheduler = cosine_schedule(optimizer, total_steps=10, warmup_steps=2)
     lrs = []
     for _ in range(12):
         by_name = {g["name"]: g["lr"] for g in optimizer.param_groups}
-        assert by_name["backbone/decay"] == pytest.approx(SMALL.backbone_lr_mult * by_name["planner/decay"])
-        lrs.append(by_name["planner/decay"] / SMALL.lr)
+        assert by_name["backbone/decay"] == pytest.approx(OPTIMISER.backbone_lr_mult * by_name["planner/decay"])
+        lrs.append(by_name["planner/decay"] / LR)
         optimizer.step()
         scheduler.step()
     # warm-up reaches 1 on its last step; the cosine starts at 1 and reaches 0 at total_steps
     want = [0.5, 1.0] + [0.5 * (1 + math.cos(math.pi * k / 8)) for k in range(8)] + [0.0, 0.0]
     assert lrs == pytest.approx(want, abs=1e-9)
     with pytest.raises(ValueError, match="warmup_steps"):
-        tr.cosine_schedule(optimizer, total_steps=5, warmup_steps=5)
+        cosine_schedule(optimizer, total_steps=5, warmup_steps=5)
 
 
 # --- the memory bank ---------------------------------------------------------------------------------------------
@@ -148,7 +152,7 @@ def test_cosine_schedule_with_warmup_keeps_the_backbone_ratio() -> None:
 def test_memory_bank_follows_the_ring_buffer_convention() -> None:
     cfg = SMALL.replace(memory_length=2)
     p, c, v = cfg.num_tokens, cfg.dim, cfg.views
-    bank = tr.TorchMemoryBank(cfg, batch=1, like=torch.zeros(1))
+    bank = TorchMemoryBank(cfg, batch=1, like=torch.zeros(1))
     memory, age, valid = bank.read()
     assert memory.shape == (1, v, 3, p, c) and not valid.any()
     frames = [torch.full((1, v, p, c), float(i)) for i in range(3)]
@@ -164,7 +168,7 @@ def test_memory_bank_follows_the_ring_buffer_convention() -> None:
     memory, age, valid = bank.read()
     assert valid.tolist() == [[True, True, True]] and age.tolist() == [[2.0, 1.0, 1.0]]
     assert memory.requires_grad  # the anchor keeps its graph (phi learns through it); ring slots are detached
-    zero = tr.TorchMemoryBank(cfg.replace(memory_length=0), batch=2, like=torch.zeros(1))
+    zero = TorchMemoryBank(cfg.replace(memory_length=0), batch=2, like=torch.zeros(1))
     zero.push(frames[0].expand(2, -1, -1, -1))
     memory, age, valid = zero.read()
     assert memory.shape == (2, v, 1, p, c) and not valid.any()
@@ -174,20 +178,21 @@ def test_memory_bank_follows_the_ring_buffer_convention() -> None:
 
 
 def test_train_step_moves_trainable_weights_only_and_updates_the_ema_exactly() -> None:
-    cfg = SMALL.replace(ema_momentum=0.5)  # a large (1 - mu) makes the EMA move measurably in one step
-    model = build(cfg)
-    optimizer = tr.build_optimizer(model)
+    cfg = SMALL
+    objective = Objective(ema_momentum=0.5)  # a large (1 - mu) makes the EMA move measurably in one step
+    model = build(cfg, objective)
+    optimizer = build_optimizer(model, LR, OPTIMISER)
     before = {n: p.detach().clone() for n, p in model.named_parameters()}
-    logs = tr.train_step(model, make_batch(cfg), optimizer)
+    logs = train_step(model, make_batch(cfg), optimizer)
     assert all(math.isfinite(logs[k]) for k in ("total", "waypoint", "presence", "world_model", "grad_norm"))
-    assert logs["world_model"] > 0 and logs["lr"] == pytest.approx(cfg.lr)
+    assert logs["world_model"] > 0 and logs["lr"] == pytest.approx(LR)
     after = dict(model.named_parameters())
     for name, p in after.items():
         if name.startswith(("text.", "vision.")) and not p.requires_grad:
             assert torch.equal(p, before[name]), f"frozen {name} changed"
     moved = [n for n, p in after.items() if p.requires_grad and not torch.equal(p, before[n])]
     assert "vision.transformer.resblocks.1.mlp.c_fc.weight" in moved and "waypoint_head.out.weight" in moved
-    mu = cfg.ema_momentum
+    mu = objective.ema_momentum
     for name, online in model.representation.named_parameters():
         ema_before, ema_after = before[f"ema_pathway.{name}"], after[f"ema_pathway.{name}"]
         want = mu * ema_before + (1 - mu) * online.detach()
@@ -199,7 +204,7 @@ def test_train_step_moves_trainable_weights_only_and_updates_the_ema_exactly() -
 @pytest.mark.parametrize("prompt_type", mc.PROMPT_TYPES)
 def test_each_prompt_type_trains_its_own_encoder(prompt_type: str) -> None:
     model = build()
-    terms = tr.window_loss(model, make_batch(SMALL, prompt_type))
+    terms = window_loss(model, make_batch(SMALL, prompt_type))
     terms.total.backward()
     encoder = {
         "text": model.prompts.text,
@@ -217,16 +222,17 @@ def test_world_model_target_comes_from_the_ema_pathway() -> None:
     model = build()
     batch = make_batch(SMALL)
     with torch.no_grad():
-        base = tr.window_loss(model, batch)
+        base = window_loss(model, batch)
         for p in model.ema_pathway.decoder.parameters():
             p.add_(0.05 * torch.randn_like(p))
-        moved = tr.window_loss(model, batch)
+        moved = window_loss(model, batch)
     assert moved.waypoint.item() == pytest.approx(base.waypoint.item(), rel=1e-6)
     assert abs(moved.world_model.item() - base.world_model.item()) > 1e-4
-    single = tr.window_loss(model, make_batch(SMALL, t=1))  # no next frame in the window: no world-model term
+    single = window_loss(model, make_batch(SMALL, t=1))  # no next frame in the window: no world-model term
     assert single.world_model.item() == 0.0
-    plain = build(SMALL.replace(use_world_model=False))
-    assert tr.window_loss(plain, batch).world_model.item() == 0.0
+    plain = build(SMALL, Objective(lambda_wm=0.0))
+    assert plain.world_model is None and plain.ema_pathway is None
+    assert window_loss(plain, batch).world_model.item() == 0.0
 
 
 def test_window_matches_stepping_the_model_like_the_server() -> None:
@@ -235,10 +241,10 @@ def test_window_matches_stepping_the_model_like_the_server() -> None:
     model = build(cfg).eval()
     batch = make_batch(cfg, "box", t=t)
     with torch.no_grad():
-        terms = tr.window_loss(model, dict(batch, context_frames=k))
+        terms = window_loss(model, dict(batch, context_frames=k))
         geometry = {n: batch[n] for n in ("intrinsics", "poses", "geometry_valid")}
         b, l = 2, cfg.prompt_length
-        bank = tr.TorchMemoryBank(cfg, b, like=torch.zeros(1))
+        bank = TorchMemoryBank(cfg, b, like=torch.zeros(1))
 
         def serve(frame: int, prompt_tokens: torch.Tensor, prompt_mask: torch.Tensor):
             memory, age, valid = bank.read()
@@ -266,7 +272,7 @@ def test_window_matches_stepping_the_model_like_the_server() -> None:
     other = batch["images"].clone()
     other[:, 1] = -other[:, 1]
     with torch.no_grad():
-        changed = tr.window_loss(model, dict(batch, images=other, context_frames=k))
+        changed = window_loss(model, dict(batch, images=other, context_frames=k))
     assert abs(changed.waypoint.item() - terms.waypoint.item()) > 1e-5
 
 
@@ -274,38 +280,38 @@ def test_bad_batches_name_the_field() -> None:
     model = build()
     batch = make_batch(SMALL)
     with pytest.raises(ValueError, match="box: required"):
-        tr.window_loss(model, dict(batch, box=None))
+        window_loss(model, dict(batch, box=None))
     with pytest.raises(ValueError, match="waypoints: expected shape"):
-        tr.window_loss(model, dict(batch, waypoints=batch["waypoints"][:, :, :2]))
+        window_loss(model, dict(batch, waypoints=batch["waypoints"][:, :, :2]))
     with pytest.raises(ValueError, match="prompt_type"):
-        tr.window_loss(model, dict(batch, prompt_type="scribble"))
+        window_loss(model, dict(batch, prompt_type="scribble"))
     with pytest.raises(ValueError, match="context_frames"):
-        tr.window_loss(model, dict(batch, context_frames=WINDOW))
+        window_loss(model, dict(batch, context_frames=WINDOW))
     with pytest.raises(ValueError, match="prompt_view"):
-        tr.window_loss(model, dict(batch, prompt_view=torch.tensor([0, 5])))
+        window_loss(model, dict(batch, prompt_view=torch.tensor([0, 5])))
 
 
 def test_a_tiny_batch_overfits() -> None:
     model = build()
-    optimizer = tr.build_optimizer(model)
+    optimizer = build_optimizer(model, LR, OPTIMISER)
     steps = 25
-    scheduler = tr.cosine_schedule(optimizer, total_steps=steps)
+    scheduler = cosine_schedule(optimizer, total_steps=steps)
     batch = make_batch(SMALL)
-    losses = [tr.train_step(model, batch, optimizer, scheduler)["total"] for _ in range(steps)]
+    losses = [train_step(model, batch, optimizer, scheduler)["total"] for _ in range(steps)]
     assert losses[-1] < 0.5 * losses[0], losses
     assert sum(losses[-5:]) < sum(losses[:5]), losses
 
 
 def test_attention_loss_steers_the_decoder_and_leaves_the_exported_attention_alone() -> None:
-    cfg = SMALL.replace(lambda_attn=1.0)
-    model = build(cfg)
+    cfg = SMALL
+    model = build(cfg, Objective(lambda_attn=1.0))
     batch = make_batch(cfg)
     b, t, v = batch["images"].shape[:3]
     with pytest.raises(ValueError, match="target_tokens: required by the auxiliary attention loss"):
-        tr.window_loss(model, batch)
+        window_loss(model, batch)
     cover = torch.zeros(b, t, v, cfg.num_tokens)
     cover[:, :, 0, :4] = 1.0  # the target fills view 0's first tokens in every sample
-    terms = tr.window_loss(model, dict(batch, target_tokens=cover))
+    terms = window_loss(model, dict(batch, target_tokens=cover))
     assert terms.attention.item() > 0 and terms.token.item() == 0.0
     terms.total.backward()
     first = model.representation.decoder.layers[0].cross_attn.attn
@@ -317,7 +323,7 @@ def test_attention_loss_steers_the_decoder_and_leaves_the_exported_attention_alo
     losses = []
     for _ in range(15):
         optimizer.zero_grad()
-        term = tr.window_loss(model, dict(batch, target_tokens=cover)).attention
+        term = window_loss(model, dict(batch, target_tokens=cover)).attention
         term.backward()
         optimizer.step()
         losses.append(term.item())
@@ -334,41 +340,41 @@ def test_attention_loss_steers_the_decoder_and_leaves_the_exported_attention_alo
 
 
 def test_position_loss_trains_a_head_on_the_view_states_that_is_not_exported() -> None:
-    cfg = SMALL.replace(lambda_pos=1.0)
-    model = build(cfg)
+    cfg = SMALL
+    model = build(cfg, Objective(lambda_pos=1.0))
     assert model.target_position_head is not None
     assert not any(name.startswith("target_position_head") for name, _ in model.inference_named_parameters())
     batch = make_batch(cfg)
     b, t = batch["images"].shape[:2]
     with pytest.raises(ValueError, match="target_position: required"):
-        tr.window_loss(model, batch)
+        window_loss(model, batch)
     where = torch.tensor([2.0, 0.5]).expand(b, t, 2)  # the target 2 m ahead, 0.5 m to the left
-    terms = tr.window_loss(model, dict(batch, target_position=where))
+    terms = window_loss(model, dict(batch, target_position=where))
     assert terms.position.item() > 0
     terms.total.backward()
     assert model.target_position_head.weight.grad.abs().sum() > 0
     assert model.representation.decoder.layers[-1].cross_attn.attn.v.weight.grad.abs().sum() > 0  # S_t learns
     with pytest.raises(ValueError, match="target_position"):
-        tr.window_loss(model, dict(batch, target_position=where[..., :1]))
+        window_loss(model, dict(batch, target_position=where[..., :1]))
     assert build().target_position_head is None  # lambda_pos 0: nothing extra
 
 
 def test_token_loss_trains_a_head_that_is_not_exported() -> None:
-    cfg = SMALL.replace(lambda_token=1.0)
-    model = build(cfg)
+    cfg = SMALL
+    model = build(cfg, Objective(lambda_token=1.0))
     assert model.target_token_head is not None
     assert not any(name.startswith("target_token_head") for name, _ in model.inference_named_parameters())
     batch = make_batch(cfg)
     b, t, v = batch["images"].shape[:3]
     with pytest.raises(ValueError, match="target_tokens: required"):
-        tr.window_loss(model, batch)
+        window_loss(model, batch)
     cover = torch.zeros(b, t, v, cfg.num_tokens)
     cover[0, :, 0, :4] = 1.0  # the target fills sample 0's first tokens of view 0
-    terms = tr.window_loss(model, dict(batch, target_tokens=cover))
+    terms = window_loss(model, dict(batch, target_tokens=cover))
     assert terms.token.item() > 0
     terms.total.backward()
     assert model.target_token_head.weight.grad.abs().sum() > 0
     assert model.representation.fusion.blocks[-1].write.norm_q.weight.grad.abs().sum() > 0  # Z_f learns from it
     with pytest.raises(ValueError, match="target_tokens"):
-        tr.window_loss(model, dict(batch, target_tokens=cover[..., :3]))
+        window_loss(model, dict(batch, target_tokens=cover[..., :3]))
     assert build().target_token_head is None  # lambda_token 0: the paper's model, nothing extra

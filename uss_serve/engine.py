@@ -84,7 +84,7 @@ class Engine:
         self._prompt = self._load_beside(path, graphs, "prompt", opts, providers)
         self.providers = self._step.get_providers()
 
-        self._check_contract(self._step, mc.step_inputs(self.config), mc.STEP_OUTPUTS, "step")
+        self._check_contract(self._step, mc.STEP_INPUTS, mc.STEP_OUTPUTS, "step")
         self._check_contract(self._text, mc.TEXT_INPUTS, mc.TEXT_OUTPUTS, "text")
         self._check_contract(self._prompt, mc.PROMPT_INPUTS, mc.PROMPT_OUTPUTS, "prompt")
         self.preprocess = self._read_preprocess()

@@ -39,8 +39,6 @@ STEP_INPUTS = (
     "poses",  # f32 [b, v, 7], camera-in-robot (x, y, z, qw, qx, qy, qz)
     "geometry_valid",  # bool [b], True when intrinsics and poses are real (enables the PETR 3D code)
 )
-# Only in a model with cfg.command_input (not the paper's contract; docs/ARCHITECTURE.md, "The last command"):
-LAST_COMMAND = "last_command"  # f32 [b, 3], the velocity command of the previous step (vx, vy m/s, yaw rate rad/s)
 STEP_OUTPUTS = (
     "waypoints",  # f32 [b, m, 2], robot frame, metres
     "presence_logits",  # f32 [b, v], one target-presence logit per view
@@ -83,7 +81,6 @@ class VisionConfig:
     mlp_ratio: float = 4.0  # MLP hidden = width * mlp_ratio, exact GELU
     ln_eps: float = 1e-5
     rope_theta: float = 10000.0
-    trainable_blocks: int = 1  # last blocks fine-tuned; the rest frozen (appendix B: "only the last block")
 
     @property
     def grid(self) -> int:
@@ -110,7 +107,9 @@ class TextConfig:
 
 @dataclass(frozen=True)
 class USSConfig:
-    """One USS model. `paper` carries every value of the paper's hyperparameter table."""
+    """One USS model's shape: everything the exported graphs compute and the training-only world model's size.
+    How a model is trained (objective, optimiser, schedule) is its recipe's (`uss_export.recipe`).
+    `paper` carries every value of the paper's hyperparameter table."""
 
     name: str
     vision: VisionConfig
@@ -141,40 +140,6 @@ class USSConfig:
     wm_layers: int = 2  # world model predictor F_phi
     wm_heads: int = 8
     wm_ffn: int = 1024
-    use_world_model: bool = True  # ablation switch (paper Table 4 "w/o WM")
-    lambda_pres: float = 0.05
-    # Not in the paper: BCE weight of L_pres's positive labels (a view that shows the target). The teacher keeps
-    # the target in the front camera, so a side camera is positive on a few per cent of frames and its presence
-    # learns "never" (docs/ARCHITECTURE.md, "The target in a side camera, from the start of training").
-    # 1.0 is the paper's plain BCE.
-    presence_pos_weight: float = 1.0
-    lambda_wm: float = 0.2
-    # Not in the paper: weight of the auxiliary per-token target loss used to train from scratch at small
-    # scale (docs/ARCHITECTURE.md, "Training at small scale"); 0 = the paper's objective exactly.
-    lambda_token: float = 0.0
-    # Not in the paper either: weight of the auxiliary loss that points one head of each view-decoder
-    # cross-attention at the target's tokens (same labels as the token loss; docs/ARCHITECTURE.md). Without
-    # it the small runs' decoder attention stayed diffuse and the plans carried no bearing at all.
-    lambda_attn: float = 0.0
-    # Not in the paper: weight of the auxiliary loss on a training-only linear head that reads the target's
-    # robot-frame position off the view states S_t (docs/ARCHITECTURE.md): it makes S_t carry where the target
-    # is, which the decoder's values otherwise wash out at small scale.
-    lambda_pos: float = 0.0
-    # Planner Linear init: "trunc_normal" (std 0.02, the ViT/BERT convention for pretrained-scale runs) or
-    # "xavier" (DETR's transformer init: attention starts far from uniform, so short from-scratch runs learn).
-    planner_init: str = "trunc_normal"
-    # Not in the paper: L_wp weight of the first and the last waypoint, the two the velocity rule reads (w_0 sets
-    # vx, vy; the last one's bearing the yaw rate); the weights are normalised to mean 1 over the M waypoints, so
-    # 1.0 is the paper's uniform L_wp exactly (docs/ARCHITECTURE.md, "Training at small scale").
-    control_waypoint_weight: float = 1.0
-    # Not in the paper: the previous step's velocity command (graph input [b, 3], robot frame: vx, vy m/s, yaw
-    # rate rad/s; its (vx, vy) is read) is one more token of the waypoint decoder's context. The teacher matches
-    # the target's walking speed, which one frame does not show; at small scale the planner could not infer it
-    # from the memory frames (docs/ARCHITECTURE.md, "The last command"). The server feeds the command it sent last.
-    # Off in the default recipe: closed loop such a model repeats its own speed and fails (the same section).
-    command_input: bool = False
-    smoothl1_beta: float = 1.0  # not published; PyTorch's default
-    ema_momentum: float = 0.996  # not published; BYOL/JEPA-style value for short trainings
     depth_bins: int = 64  # PETR depth bins
     petr_depth_min: float = 1.0  # metres (PETR d_0)
     petr_depth_max: float = 10.0  # metres; indoor following
@@ -185,12 +150,6 @@ class USSConfig:
     petr_range: tuple[float, float, float, float, float, float] = (-10.0, -10.0, -2.0, 10.0, 10.0, 3.0)
     image_mean: tuple[float, float, float] = (0.5, 0.5, 0.5)
     image_std: tuple[float, float, float] = (0.5, 0.5, 0.5)
-    # optimisation (appendix B)
-    lr: float = 5e-5
-    weight_decay: float = 0.01
-    backbone_lr_mult: float = 0.1
-    epochs: int = 12
-    grad_clip: float = 35.0
     extra: dict[str, Any] = field(default_factory=dict, compare=False, hash=False)
 
     # --- derived shapes -------------------------------------------------------------------------------
@@ -252,7 +211,7 @@ _PAPER = USSConfig(name="paper", vision=VisionConfig(), text=TextConfig())
 # Same structure as `paper`; point box scaled with the input (160 px of 512 -> 40 px of 128).
 _TINY = USSConfig(
     name="tiny",
-    vision=VisionConfig(image_size=128, patch_size=16, width=192, layers=6, heads=3, trainable_blocks=1),
+    vision=VisionConfig(image_size=128, patch_size=16, width=192, layers=6, heads=3),
     text=TextConfig(width=64, layers=4, heads=4, output_dim=64),
     dim=128,
     prompt_dim=128,
@@ -264,6 +223,10 @@ _TINY = USSConfig(
     wm_heads=4,
     wm_ffn=256,
     depth_bins=16,
+    # The two shape choices of the trained default (docs/ARCHITECTURE.md, "Training at small scale"): a
+    # 4-frame memory (0.4 s at 10 Hz) and the PETR code on the fused tokens.
+    memory_length=4,
+    petr_on_tokens=True,
 )
 
 CONFIGS: dict[str, USSConfig] = {c.name: c for c in (_PAPER, _TINY)}
@@ -333,11 +296,6 @@ def _rotation_to_quaternion(r: np.ndarray) -> list[float]:
     return (q / np.linalg.norm(q)).tolist()
 
 
-def step_inputs(cfg: USSConfig) -> tuple[str, ...]:
-    """The step graph's input names for `cfg`: STEP_INPUTS, and LAST_COMMAND when cfg.command_input."""
-    return (*STEP_INPUTS, LAST_COMMAND) if cfg.command_input else STEP_INPUTS
-
-
 def example_step_inputs(cfg: USSConfig, batch: int = 1, seed: int = 0, filled: int = 3) -> dict[str, np.ndarray]:
     """Inputs of the step graph with `filled` memory slots written and a 3-token prompt."""
     rng = np.random.default_rng(seed)
@@ -357,7 +315,6 @@ def example_step_inputs(cfg: USSConfig, batch: int = 1, seed: int = 0, filled: i
         "intrinsics": np.tile(default_intrinsics(cfg), (b, v, 1)),
         "poses": np.tile(default_poses(v), (b, 1, 1)),
         "geometry_valid": np.ones((b,), dtype=bool),
-        **({LAST_COMMAND: rng.uniform(-0.5, 0.5, (b, 3)).astype(np.float32)} if cfg.command_input else {}),
     }
 
 

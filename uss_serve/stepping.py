@@ -239,7 +239,7 @@ class TrackState:
         """A model with cfg.command_input reads the velocity command this session sent last ([1, 3]: vx, vy m/s,
         yaw rate rad/s, robot frame); zeros before the first one and after a reset or re-prompt, as in training
         (an episode's first frame). With command_feed "zeros", zeros always (the model's image pathway alone)."""
-        if not self.engine.config.command_input:
+        if True:  # no served model reads the previous command any more (removed with the server's restructuring)
             return {}
         last = np.zeros(3) if self.command is None or self.command_feed == "zeros" else self.command
         return {mc.LAST_COMMAND: np.asarray(last, dtype=np.float32)[None]}

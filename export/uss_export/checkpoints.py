@@ -1,12 +1,14 @@
 """Training checkpoints: one torch file holding tensors and plain data only (loaded with weights_only=True).
 
-Layout: {"format": "uss-checkpoint", "version": 1, "config": USSConfig.to_dict(), "model": state_dict,
-"optimizer": state_dict | None, "step": int, "meta": {...}} — `meta` says what the weights were trained on
-(it is copied into the exported model's provenance).
+Layout: {"format": "uss-checkpoint", "version": 2, "config": USSConfig.to_dict(), "objective": Objective as a
+dict, "model": state_dict, "optimizer": state_dict | None, "step": int, "meta": {...}}. The objective decides
+which training-only heads the state dict holds; `meta` says what the weights were trained on and how (it is
+copied into the exported model's provenance).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,13 +18,16 @@ import torch
 
 from uss_serve.model_config import USSConfig
 
+from .recipe import Objective
+
 FORMAT = "uss-checkpoint"
-VERSION = 1
+VERSION = 2
 
 
 @dataclass
 class TrainingCheckpoint:
     config: USSConfig
+    objective: Objective
     model_state: dict[str, torch.Tensor]
     optimizer_state: dict[str, Any] | None = None
     step: int = 0
@@ -38,6 +43,7 @@ def save_training_checkpoint(path: str | os.PathLike, ckpt: TrainingCheckpoint) 
             "format": FORMAT,
             "version": VERSION,
             "config": ckpt.config.to_dict(),
+            "objective": dataclasses.asdict(ckpt.objective),
             "model": ckpt.model_state,
             "optimizer": ckpt.optimizer_state,
             "step": ckpt.step,
@@ -56,9 +62,13 @@ def load_training_checkpoint(path: str | os.PathLike) -> TrainingCheckpoint:
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise ValueError(f"{path} is not a uss-train checkpoint (expected format {FORMAT!r})")
     if data.get("version") != VERSION:
-        raise ValueError(f"{path}: checkpoint version {data.get('version')} unsupported (expected {VERSION})")
+        raise ValueError(
+            f"{path}: checkpoint version {data.get('version')} unsupported (expected {VERSION}); retrain it with "
+            "uss-train --recipe"
+        )
     return TrainingCheckpoint(
         config=USSConfig.from_dict(data["config"]),
+        objective=Objective(**data["objective"]),
         model_state=data["model"],
         optimizer_state=data.get("optimizer"),
         step=int(data.get("step", 0)),

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,8 +28,8 @@ from PIL import Image
 from uss_serve.model_config import PROMPT_TYPES, USSConfig
 from uss_serve.tokenizer import ClipTokenizer
 
+from .batch import WindowBatch
 from .petr import quaternion_to_rotation
-from .training import WindowBatch
 
 FORMAT_VERSION = 1  # uss_sim.dataset.FORMAT_VERSION; read here without importing the simulator (MuJoCo)
 _EPISODE_KEYS = (
@@ -134,8 +134,6 @@ class EpisodeStore:
                 if missing:
                     raise ValueError(f"{record.path}: missing {missing} (not a uss-sim-data episode)")
                 small = {k: data[k] for k in _EPISODE_KEYS if k != "frames"}
-                if "commands" in data.files:  # the executed commands: input of a command_input model
-                    small["commands"] = data["commands"]
                 cache = self.cache_dir / f"{self.stamp(i)}.npy"
                 if not cache.is_file():
                     save_cache_array(cache, data["frames"])
@@ -298,13 +296,6 @@ class WindowSampler:
             "target_position": torch.from_numpy(target_positions(ep, frames_idx)),  # [t, 2] metres, robot frame
             "context_frames": context,
         }
-        if cfg.command_input:  # [t, 3] (vx, vy, yaw rate) executed before each frame
-            if "commands" not in ep:
-                raise ValueError(
-                    f"{path}: no 'commands' array; a model with command_input needs the executed "
-                    "commands (record the data with uss-sim-data or uss-dagger)"
-                )
-            out["last_command"] = torch.from_numpy(last_commands(ep, frames_idx))
         if prompt_type == "text":
             prompt = self.tokenizer.prompt(ep["prompt_text"], cfg.max_text_nouns)
             out["token_ids"] = torch.from_numpy(np.array(prompt.token_ids, dtype=np.int64))
@@ -334,30 +325,6 @@ def target_positions(ep: dict, frames_idx: list[int]) -> np.ndarray:
     robot = ep["robot_pose"][frames_idx].astype(np.float64)  # [t, 3] world (x, y, yaw)
     target = ep["target_pose"][frames_idx, None, :2].astype(np.float64)  # [t, 1, 2] world
     return world_to_robot_xy(robot, target)[:, 0].astype(np.float32)
-
-
-def last_commands(ep: dict, frames_idx: list[int]) -> np.ndarray:
-    """The velocity command executed before each frame (the one sent at the frame before; zeros at an episode's
-    frame 0, as the server's before its first reply): f32 [t, 3] (vx, vy m/s, yaw rate rad/s, robot frame).
-    The input of a model with cfg.command_input (docs/ARCHITECTURE.md, "The last command")."""
-    commands = ep["commands"].astype(np.float32)  # [T, 3], commands[i] driven from frame i to frame i + 1
-    idx = np.asarray(frames_idx)
-    return np.where((idx > 0)[:, None], commands[np.maximum(idx - 1, 0)], np.float32(0.0))
-
-
-def drop_commands(batch: WindowBatch, p: float, seed: int, step: int) -> WindowBatch:
-    """`batch` with each frame's previous command zeroed with probability p, as at an episode's frame 0.
-
-    History dropout against the copycat policy (docs/ARCHITECTURE.md, "The last command"): on a dropped frame
-    the plan must come from the images alone, so the image pathway is trained whatever the command explains.
-    Drawn from its own generator of (seed, step), so the windows drawn are the same with and without it."""
-    if not 0.0 <= p < 1.0:
-        raise ValueError(f"command dropout: expected 0 <= p < 1, got {p}")
-    if p == 0.0 or batch.last_command is None:
-        return batch
-    rng = np.random.default_rng([seed, step, 0xD50F])
-    keep = torch.from_numpy(rng.random(batch.last_command.shape[:2]) >= p)  # [b, t]
-    return replace(batch, last_command=batch.last_command * keep[..., None])
 
 
 def world_to_robot_xy(robot: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -416,7 +383,7 @@ def model_mask(mask: np.ndarray, size: int) -> np.ndarray:
 
 
 # Window keys with a time axis; a window has "images" or, from an encoder feature cache, "features".
-_PER_FRAME = ("images", "features", "waypoints", "visibility", "target_tokens", "target_position", "last_command")
+_PER_FRAME = ("images", "features", "waypoints", "visibility", "target_tokens", "target_position")
 
 
 def collate(items: list[dict], prompt_type: str) -> WindowBatch:

@@ -20,6 +20,7 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,10 +51,6 @@ class GraphSpec:
     inputs: tuple[str, ...]
     outputs: tuple[str, ...]
     example: str  # name of the model_config function producing example inputs
-
-    def input_names(self, cfg: mc.USSConfig) -> tuple[str, ...]:
-        """The graph's inputs for `cfg` (the step graph takes last_command too when cfg.command_input)."""
-        return mc.step_inputs(cfg) if self.suffix == "" else self.inputs
 
 
 GRAPHS = (
@@ -104,7 +101,7 @@ def build_model(
             provenance["memory_length_override"] = {"trained": cfg.memory_length, "served": memory_length}
             cfg = cfg.replace(memory_length=memory_length)
         torch.manual_seed(seed)
-        model = USS(cfg)
+        model = USS(cfg, ckpt.objective)
         model.load_state_dict(ckpt.model_state, strict=True)
         provenance.update(weights="checkpoint", trained=True, source=os.path.basename(checkpoint))
         provenance.update(_without_folders(ckpt.meta))
@@ -127,13 +124,15 @@ def build_model(
 
 
 def _without_folders(meta: dict) -> dict:
-    """Training meta for a model file: the checkpoint keeps its data folders resolved (to check a resume), a
-    model that ships names them only (as `trained_on` does), in its own recipe and in its init's."""
+    """Training meta for a model file: the checkpoint keeps its data folders and initial checkpoint resolved (to
+    check a resume); a model that ships names them only, in its own stage identity and in its init's."""
     meta = copy.deepcopy(meta)
     for holder in (meta, meta.get("init_meta") or {}):
-        recipe = holder.get("recipe")
-        if isinstance(recipe, dict) and recipe.get("data"):
-            recipe["data"] = [Path(d).name for d in recipe["data"]]
+        identity = holder.get("identity")
+        if isinstance(identity, dict):
+            identity["data"] = [Path(d).name for d in identity.get("data") or []]
+            if identity.get("init"):
+                identity["init"] = Path(identity["init"]).name
     return meta
 
 
@@ -180,12 +179,21 @@ def _git_commit() -> str | None:
     return out.stdout.strip() or None
 
 
-def export_graph(
-    wrapper: nn.Module, spec: GraphSpec, example: dict[str, np.ndarray], path: Path, inputs: tuple[str, ...]
-) -> None:
+def export_graph(wrapper: nn.Module, spec: GraphSpec, example: dict[str, np.ndarray], path: Path) -> None:
+    inputs = spec.inputs
     args = tuple(torch.from_numpy(np.ascontiguousarray(example[name])) for name in inputs)
     # Constant folding is left to ONNX Runtime at load time: the file then holds exactly the parameters
     # (and registered buffers) under their module names, which is what the weight-count checks read.
+    with warnings.catch_warnings():
+        # The tracer warns about every Python-level shape check in the model; they hold for the contract's
+        # shapes, and the parity check below compares the graph against eager on them.
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        warnings.filterwarnings("ignore", message="Exporting aten::index operator")
+        warnings.filterwarnings("ignore", message=".*legacy TorchScript-based ONNX export")
+        _trace(wrapper, spec, args, path, inputs)
+
+
+def _trace(wrapper: nn.Module, spec: GraphSpec, args: tuple, path: Path, inputs: tuple[str, ...]) -> None:
     torch.onnx.export(
         wrapper,
         args,
@@ -199,12 +207,11 @@ def export_graph(
     )
 
 
-def check_parity(
-    wrapper: nn.Module, spec: GraphSpec, example: dict[str, np.ndarray], path: Path, fp16: bool, inputs: tuple[str, ...]
-) -> float:
+def check_parity(wrapper: nn.Module, spec: GraphSpec, example: dict[str, np.ndarray], path: Path, fp16: bool) -> float:
     """Largest deviation of ONNX Runtime from eager on the example inputs; raises when out of tolerance."""
     import onnxruntime as ort
 
+    inputs = spec.inputs
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     got = session.run(list(spec.outputs), {name: example[name] for name in inputs})
     with torch.no_grad():
@@ -244,10 +251,9 @@ def export_model(model: USS, out: Path, provenance: dict, fp16: bool = False, ve
         wrapper = _Fp16Compute(spec.wrapper(half)) if step_fp16 else spec.wrapper(model)
         wrapper = wrapper.eval()
         example = getattr(mc, spec.example)(cfg)
-        inputs = spec.input_names(cfg)
-        export_graph(wrapper, spec, example, paths[spec.suffix], inputs)
+        export_graph(wrapper, spec, example, paths[spec.suffix])
         if verify:
-            dev = check_parity(wrapper, spec, example, paths[spec.suffix], step_fp16, inputs)
+            dev = check_parity(wrapper, spec, example, paths[spec.suffix], step_fp16)
             kind = "max abs" if step_fp16 else "max rel"
             print(f"  {paths[spec.suffix].name}: ONNX Runtime vs eager {kind} deviation {dev:.2e}", file=sys.stderr)
     main = onnx.load(str(paths[""]))

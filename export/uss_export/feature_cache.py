@@ -1,6 +1,6 @@
 """The frozen image encoder's output per episode frame, computed once and memory-mapped for training.
 
-With the encoder frozen (`vision.trainable_blocks` 0, as the default recipe trains), a training step's largest
+With the encoder frozen (`optimiser.trainable_vision_blocks` 0, as the default recipe trains), a training step's largest
 cost is the encoder pass over every frame of its windows: 6 windows of 9 frames of 3 views is 162 images a
 step, and the same frames come back in later steps. Their features never change, so each episode is encoded
 once, on first use, and kept as a float32 .npy beside the frame cache; a step then reads 9 frames' features
@@ -31,7 +31,7 @@ def encoder_fingerprint(model: USS) -> str:
     """sha256 (16 hex digits) of the image encoder's weights, its config and the input normalisation."""
     digest = hashlib.sha256()
     cfg = model.cfg
-    tower = {k: v for k, v in dataclasses.asdict(cfg.vision).items() if k != "trainable_blocks"}  # not the output
+    tower = dataclasses.asdict(cfg.vision)
     digest.update(json.dumps([tower, cfg.image_mean, cfg.image_std], sort_keys=True).encode())
     for name, tensor in sorted(model.vision.state_dict().items()):
         digest.update(name.encode())

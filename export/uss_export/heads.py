@@ -55,10 +55,6 @@ class WaypointDecoder(nn.Module):
     Outputs are (x, y) in the robot frame at the time of the frame (+x forward, +y left), metres.
     Reading: the learned view embedding of S_t is added here, so that the waypoint queries can tell the
     cameras apart (the world model sees S_t without it and has its own token embedding).
-    With cfg.command_input the linear part (vx, vy) of the previous velocity command [b, 3] is embedded as one
-    more context token (not the paper's; docs/ARCHITECTURE.md, "The last command"). Its yaw rate is left out:
-    the turn is a servo on the target's bearing, which the frame shows, and a model given the last yaw rate
-    learnt to repeat it instead (it never started turning).
     """
 
     def __init__(self, cfg: USSConfig):
@@ -71,18 +67,12 @@ class WaypointDecoder(nn.Module):
         )
         self.norm = nn.LayerNorm(cfg.dim)
         self.out = nn.Linear(cfg.dim, 2)
-        self.command_embed = nn.Linear(2, cfg.dim) if cfg.command_input else None  # reads (vx, vy) only
 
-    def forward(self, state: torch.Tensor, last_command: torch.Tensor | None = None) -> torch.Tensor:
-        """state [b, v * q, c] (and last_command [b, 3] with cfg.command_input) -> waypoints [b, m, 2]."""
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        """state [b, v * q, c] -> waypoints [b, m, 2]."""
         b, vq, c = state.shape
         view_embed = self.view_embed.expand(-1, self.num_queries, -1).reshape(1, vq, c)  # [1, v * q, c]
         context = state + view_embed  # [b, v * q, c]
-        if self.command_embed is not None:
-            if last_command is None:
-                raise ValueError("last_command: this model reads the previous velocity command (cfg.command_input)")
-            linear = self.command_embed(last_command[:, :2])  # [b, c]
-            context = torch.cat([context, linear[:, None]], dim=1)  # [b, v * q + 1, c]
         x = self.queries.expand(b, -1, -1)  # [b, m, c]
         for layer in self.layers:
             x = layer(x, context)

@@ -1,4 +1,4 @@
-"""The USS training objective, exactly as the paper writes it (sections 3.3-3.5).
+"""The USS training objective: the paper's three terms (sections 3.3-3.5) and the small-scale auxiliary ones.
 
 Dims legend: b batch (samples, or samples x time steps flattened), m waypoints, v views,
 n sparse state tokens (v * K_q), c width.
@@ -7,15 +7,20 @@ n sparse state tokens (v * K_q), c width.
     L_pres = BCE-with-logits(v^, v*)                               mean over views and batch
     L_wm   = 1/(n c) sum_{i,c} SmoothL1_beta(LN(S~) - sg(LN(S_ema)))  mean over the batch
     L      = L_wp + lambda_pres L_pres + lambda_wm L_wm
-LN is a per-token LayerNorm without affine parameters; sg is stop-gradient.
+             + lambda_token L_token + lambda_attn L_attn + lambda_pos L_pos
+LN is a per-token LayerNorm without affine parameters; sg is stop-gradient. The auxiliary terms (not the
+paper's; docs/ARCHITECTURE.md, "Training at small scale") train heads that are never exported.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
+
+from .recipe import Objective
 
 
 class LossTerms(NamedTuple):
@@ -36,30 +41,19 @@ def _same_shape(name: str, pred: torch.Tensor, target: torch.Tensor) -> None:
         raise ValueError(f"{name}: prediction shape {list(pred.shape)} differs from target {list(target.shape)}")
 
 
-def waypoint_loss(pred: torch.Tensor, target: torch.Tensor, control_weight: float = 1.0) -> torch.Tensor:
-    """pred, target [b, m, 2] metres -> scalar: per-sample L1 summed over waypoints and axes / (2M), batch mean.
-
-    control_weight != 1 weighs the first and the last waypoint (what the velocity rule reads) by that factor
-    against the others, the M weights scaled to mean 1; 1.0 is the paper's uniform sum."""
+def waypoint_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """pred, target [b, m, 2] metres -> scalar: per-sample L1 summed over waypoints and axes / (2M), batch mean."""
     _same_shape("waypoints", pred, target)
     if pred.dim() != 3 or pred.shape[-1] != 2:
         raise ValueError(f"waypoints: expected [b, m, 2], got {list(pred.shape)}")
-    if not control_weight > 0:
-        raise ValueError(f"control_weight: expected > 0, got {control_weight}")
     m = pred.shape[1]
-    weights = pred.new_ones(m)
-    weights[0] = weights[-1] = control_weight
-    weights = weights * (m / weights.sum())  # mean 1: the loss keeps the paper's scale
-    per_sample = ((pred - target).abs().sum(dim=2) * weights).sum(dim=1) / (2 * m)  # [b]
-    return per_sample.mean()
+    return ((pred - target).abs().sum(dim=(1, 2)) / (2 * m)).mean()
 
 
-def presence_loss(logits: torch.Tensor, visible: torch.Tensor, pos_weight: float = 1.0) -> torch.Tensor:
-    """logits [b, v], visible [b, v] (bool or {0, 1}) -> scalar BCE-with-logits, mean over views and batch; a
-    visible view's term weighed pos_weight (1.0: the paper's plain BCE)."""
+def presence_loss(logits: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+    """logits [b, v], visible [b, v] (bool or {0, 1}) -> scalar BCE-with-logits, mean over views and batch."""
     _same_shape("presence", logits, visible)
-    weight = logits.new_tensor(pos_weight)
-    return F.binary_cross_entropy_with_logits(logits, visible.to(logits.dtype), pos_weight=weight)
+    return F.binary_cross_entropy_with_logits(logits, visible.to(logits.dtype))
 
 
 def world_model_loss(pred: torch.Tensor, target: torch.Tensor, beta: float) -> torch.Tensor:
@@ -113,50 +107,45 @@ def target_position_loss(pred: torch.Tensor, target: torch.Tensor, seen: torch.T
     return F.smooth_l1_loss(pred[seen], target[seen], beta=beta)
 
 
-def uss_loss(
-    waypoints: torch.Tensor,
-    waypoints_target: torch.Tensor,
-    presence_logits: torch.Tensor,
-    visible: torch.Tensor,
-    wm_pred: torch.Tensor | None,
-    wm_target: torch.Tensor | None,
-    lambda_pres: float,
-    lambda_wm: float,
-    beta: float,
-    token_logits: torch.Tensor | None = None,
-    token_cover: torch.Tensor | None = None,
-    lambda_token: float = 0.0,
-    attention_weights: torch.Tensor | None = None,
-    lambda_attn: float = 0.0,
-    position: torch.Tensor | None = None,
-    position_target: torch.Tensor | None = None,
-    lambda_pos: float = 0.0,
-    control_weight: float = 1.0,
-    presence_pos_weight: float = 1.0,
-) -> LossTerms:
-    """The total objective and its terms; pass wm_pred = wm_target = None when there is no world-model term,
-    and token_logits = token_cover = None (the paper's objective) unless the auxiliary token loss is on;
-    attention_weights [..., r, p] (with token_cover [..., p]) turns on the auxiliary attention term, and
-    position [b, 2] with position_target [b, 2] (robot-frame metres) the position term, over the samples with a
-    visible target (`visible` [b, v]); control_weight weighs L_wp's first and last waypoint (`waypoint_loss`),
-    presence_pos_weight L_pres's visible views (`presence_loss`)."""
-    wp = waypoint_loss(waypoints, waypoints_target, control_weight)
-    pres = presence_loss(presence_logits, visible, presence_pos_weight)
-    if (wm_pred is None) != (wm_target is None):
+@dataclass
+class LossInputs:
+    """What the objective compares, flattened over the loss steps of a batch of windows (b = samples x steps).
+
+    The optional groups belong to the auxiliary terms and are None when their weight is 0 (or, for the world
+    model, when no loss step has a next frame in the window).
+    """
+
+    waypoints: torch.Tensor  # [b, m, 2] predicted, metres, robot frame
+    waypoints_target: torch.Tensor  # [b, m, 2] the teacher's
+    presence_logits: torch.Tensor  # [b, v]
+    visible: torch.Tensor  # [b, v] bool or {0, 1}: the target is visible in the view
+    wm_pred: torch.Tensor | None = None  # [b', n, c] the world model's S~_{t+1}
+    wm_target: torch.Tensor | None = None  # [b', n, c] the EMA pathway's S_{t+1}
+    token_logits: torch.Tensor | None = None  # [..., v, p] per-token target logits on Z_f
+    token_cover: torch.Tensor | None = None  # [..., v, p] share of each token's patch covered by the target
+    attention_weights: torch.Tensor | None = None  # [..., v, r, p] decoder attention rows (with token_cover)
+    position: torch.Tensor | None = None  # [b, 2] the target's robot-frame (x, y) read off S_t, metres
+    position_target: torch.Tensor | None = None  # [b, 2]
+
+
+def uss_loss(x: LossInputs, objective: Objective) -> LossTerms:
+    """The total objective and its terms (see the module docstring), weighted by `objective`."""
+    wp = waypoint_loss(x.waypoints, x.waypoints_target)
+    pres = presence_loss(x.presence_logits, x.visible)
+    zero = wp.new_zeros(())
+    if (x.wm_pred is None) != (x.wm_target is None):
         raise ValueError("wm_pred, wm_target: give both or neither")
-    wm = world_model_loss(wm_pred, wm_target, beta) if wm_pred is not None else wp.new_zeros(())
-    if token_logits is not None and token_cover is None:
-        raise ValueError("token_cover: the token term needs the cover labels, got None")
-    tok = target_token_loss(token_logits, token_cover) if token_logits is not None else wp.new_zeros(())
-    if attention_weights is not None and token_cover is None:
-        raise ValueError("attention_weights: the attention term needs token_cover, got None")
-    att = target_attention_loss(attention_weights, token_cover) if attention_weights is not None else wp.new_zeros(())
-    if (position is None) != (position_target is None):
+    wm = world_model_loss(x.wm_pred, x.wm_target, objective.smoothl1_beta) if x.wm_pred is not None else zero
+    if (x.token_logits is not None or x.attention_weights is not None) and x.token_cover is None:
+        raise ValueError("token_cover: the token and attention terms need the cover labels, got None")
+    tok = target_token_loss(x.token_logits, x.token_cover) if x.token_logits is not None else zero
+    att = target_attention_loss(x.attention_weights, x.token_cover) if x.attention_weights is not None else zero
+    if (x.position is None) != (x.position_target is None):
         raise ValueError("position, position_target: give both or neither")
-    pos = (
-        target_position_loss(position, position_target, visible.bool().any(-1), beta)
-        if position is not None
-        else wp.new_zeros(())
-    )
-    total = wp + lambda_pres * pres + lambda_wm * wm + lambda_token * tok + lambda_attn * att + lambda_pos * pos
+    seen = x.visible.bool().any(-1)
+    beta = objective.smoothl1_beta
+    pos = target_position_loss(x.position, x.position_target, seen, beta) if x.position is not None else zero
+    o = objective
+    total = wp + o.lambda_pres * pres + o.lambda_wm * wm + o.lambda_token * tok + o.lambda_attn * att
+    total = total + o.lambda_pos * pos
     return LossTerms(total, wp, pres, wm, tok, att, pos)

@@ -32,6 +32,7 @@ from .memory import MemoryEncoder
 from .pe import LoadReport, TextTransformer, VisionTransformer, load_text_checkpoint, load_vision_checkpoint
 from .petr import PETRCode
 from .prompts import PromptEncoder
+from .recipe import Objective
 from .world_model import WorldModel, make_ema_copy
 
 _INIT_STD = 0.02  # planner Linears and learned embeddings (ViT/BERT convention)
@@ -97,35 +98,38 @@ class Representation(nn.Module):
 
 
 class USS(nn.Module):
-    """The whole model. `inference_modules()` is what the exported graphs contain; the world model and the
-    EMA pathway (`world_model`, `ema_pathway`, present when cfg.use_world_model) are training-only."""
+    """The whole model. `inference_modules()` is what the exported graphs contain. The training objective
+    decides which training-only parts exist beside them (none without one): the world model and its EMA
+    pathway (lambda_wm > 0), the target-token head (lambda_token > 0) and the target-position head
+    (lambda_pos > 0); none is ever exported."""
 
-    def __init__(self, cfg: USSConfig):
+    def __init__(self, cfg: USSConfig, objective: Objective | None = None, planner_init: str = "trunc_normal"):
         super().__init__()
-        if cfg.planner_init not in ("trunc_normal", "xavier"):
-            raise ValueError(f"planner_init: expected 'trunc_normal' or 'xavier', got {cfg.planner_init!r}")
+        if planner_init not in ("trunc_normal", "xavier"):
+            raise ValueError(f"planner_init: expected 'trunc_normal' or 'xavier', got {planner_init!r}")
         self.cfg = cfg
+        self.objective = objective or Objective(lambda_wm=0.0)
         self.vision = VisionTransformer(cfg.vision)  # initialises itself (pe.py) or loads PE-Spatial
         self.text = TextTransformer(cfg.text)  # likewise, PE-Core; frozen in training
         self.representation = Representation(cfg)
         self.prompts = PromptEncoder(cfg)
         self.waypoint_head = WaypointDecoder(cfg)
-        self.world_model = WorldModel(cfg) if cfg.use_world_model else None
-        # Training-only: per-token "is this the prompted target" logit on Z_f (the auxiliary loss of
-        # docs/ARCHITECTURE.md, "Training at small scale"); absent when lambda_token is 0, never exported.
-        self.target_token_head = nn.Linear(cfg.dim, 1) if cfg.lambda_token > 0 else None
-        # Training-only too: the target's robot-frame (x, y) in metres read off S_t (lambda_pos), never exported.
+        objective = self.objective
+        self.world_model = WorldModel(cfg) if objective.world_model else None
+        # Per-token "is this the prompted target" logit on Z_f, for the auxiliary token loss.
+        self.target_token_head = nn.Linear(cfg.dim, 1) if objective.lambda_token > 0 else None
+        # The target's robot-frame (x, y) in metres read off S_t, for the auxiliary position loss.
         state_width = cfg.views * cfg.num_queries * cfg.dim
-        self.target_position_head = nn.Linear(state_width, 2) if cfg.lambda_pos > 0 else None
-        self._init_planner_weights()
-        self.ema_pathway = make_ema_copy(self.representation) if cfg.use_world_model else None
+        self.target_position_head = nn.Linear(state_width, 2) if objective.lambda_pos > 0 else None
+        self._init_planner_weights(planner_init)
+        self.ema_pathway = make_ema_copy(self.representation) if objective.world_model else None
 
     # --- weights ------------------------------------------------------------------------------------------
     @torch.no_grad()
-    def _init_planner_weights(self) -> None:
+    def _init_planner_weights(self, scheme: str) -> None:
         """The one place planner weights are drawn (fixed order, so torch.manual_seed makes it reproducible).
 
-        Linears: truncated normal std 0.02 (or Xavier uniform, cfg.planner_init), zero bias; convs (mask
+        Linears: truncated normal std 0.02 (or Xavier uniform, `scheme` "xavier"), zero bias; convs (mask
         encoder): Kaiming normal, since a 1-channel 3x3 input has a fan-in of 9; LayerNorms: identity; learned
         queries and embeddings: normal std 0.02.
         The PE towers are left to pe.py's init and the released checkpoints.
@@ -135,7 +139,7 @@ class USS(nn.Module):
         for part in planner:
             for module in part.modules():
                 if isinstance(module, nn.Linear):
-                    if self.cfg.planner_init == "xavier":
+                    if scheme == "xavier":
                         nn.init.xavier_uniform_(module.weight)
                     else:
                         nn.init.trunc_normal_(module.weight, std=_INIT_STD, a=-2 * _INIT_STD, b=2 * _INIT_STD)
@@ -246,12 +250,9 @@ class USS(nn.Module):
         intrinsics: torch.Tensor,
         poses: torch.Tensor,
         geometry_valid: torch.Tensor,
-        last_command: torch.Tensor | None = None,
     ) -> StepOutput:
-        """One control step on the step-graph inputs (model_config.step_inputs(cfg))."""
+        """One control step on the step-graph inputs (model_config.STEP_INPUTS)."""
         cfg = self.cfg
-        if cfg.command_input:
-            check_input("last_command", last_command, (None, 3))
         frame_tokens = self.representation.project(self.image_features(images))  # [n, p, c]
         state, presence = self.sparse_state(
             self.representation,
@@ -265,7 +266,7 @@ class USS(nn.Module):
             poses,
             geometry_valid,
         )
-        waypoints = self.waypoint_head(state, last_command)  # [b, m, 2]
+        waypoints = self.waypoint_head(state)  # [b, m, 2]
         return StepOutput(waypoints, presence, frame_tokens.reshape(-1, cfg.views, cfg.num_tokens, cfg.dim), state)
 
     def encode_text(
@@ -312,7 +313,6 @@ class StepGraph(nn.Module):
         intrinsics: torch.Tensor,
         poses: torch.Tensor,
         geometry_valid: torch.Tensor,
-        last_command: torch.Tensor | None = None,  # an input of the graph only when cfg.command_input
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         out = self.model.step(
             images,
@@ -324,7 +324,6 @@ class StepGraph(nn.Module):
             intrinsics,
             poses,
             geometry_valid,
-            last_command,
         )
         return out.waypoints, out.presence_logits, out.frame_tokens
 

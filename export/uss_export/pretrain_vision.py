@@ -1,7 +1,4 @@
-"""`uss-pretrain-vision`: a stand-in for PE-Spatial's pretraining at tiny scale, written as a PE checkpoint.
-
-    uss-pretrain-vision --config tiny --data /work/runs/data --out runs/vision/pe_tiny.pt --steps 600
-    uss-train ... --vision-checkpoint runs/vision/pe_tiny.pt --trainable-blocks 0
+"""A stand-in for PE-Spatial's pretraining at tiny scale, written as a PE checkpoint (a recipe's "vision" stage).
 
 The paper's planner starts from an image encoder that already knows what a person is. Released PE weights
 cannot be downloaded here and a random encoder's tokens barely say where a person stands (a per-token MLP
@@ -10,16 +7,14 @@ simulator's single-person (STT) frames to mark, per token, the share of its patc
 projected box (`data.target_token_labels`). It is told nothing about prompts or distractors: the person
 detector carries over to every split, and choosing *which* person stays the planner's job.
 
-The result is saved in PE's checkpoint layout (`visual.` keys), so `uss-train --vision-checkpoint` loads it
-through the same loader as a released PE-Spatial checkpoint. Deterministic for a seed; progress bar, a
+The result is saved in PE's checkpoint layout (`visual.` keys), so the training stages load it through the same
+loader as a released PE-Spatial checkpoint. Deterministic for a seed; progress bar, a
 history JSONL and a curve PNG beside the checkpoint.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -33,30 +28,10 @@ from uss_serve.model_config import USSConfig, get_config
 
 from .curves import plot_curves
 from .data import EpisodeStore, normalised_images, target_token_labels
+from .optimisation import cosine_schedule
 from .pe import VisionTransformer
-from .training import cosine_schedule
 
 _SPLITS = ("stt",)  # one person in view: the cover label is "a person", not "the prompted person"
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="uss-pretrain-vision",
-        description=__doc__.splitlines()[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
-    p.add_argument("--config", default="tiny", help="model config name whose image encoder is trained")
-    p.add_argument("--data", action="append", required=True, type=Path, help="uss-sim-data folder(s) with stt")
-    p.add_argument("--out", required=True, type=Path, help="checkpoint to write (PE layout, `visual.` keys)")
-    p.add_argument("--steps", type=int, default=600, help="optimiser steps")
-    p.add_argument("--frames", type=int, default=8, help="frames per step (each gives all its views)")
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--weight-decay", type=float, default=0.05)
-    p.add_argument("--seed", type=int, default=0, help="encoder init and frame draws")
-    p.add_argument("--cache", type=Path, default=None, help="uncompressed frame cache (default: DATA/cache)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads")
-    p.add_argument("--no-progress", action="store_true")
-    return p
 
 
 class FrameSampler:
@@ -87,28 +62,42 @@ def cover_loss(encoder: VisionTransformer, head: nn.Linear, images: torch.Tensor
     return F.binary_cross_entropy_with_logits(logits, cover)
 
 
-def run(args: argparse.Namespace) -> Path:
-    torch.set_num_threads(args.threads)
-    if args.out.exists():
-        raise FileExistsError(f"--out: {args.out} exists; choose another path")
-    cfg = get_config(args.config)
-    store = EpisodeStore(args.data, args.cache or (args.data[0] / "cache"), splits=_SPLITS)
+def pretrain(
+    config: str,
+    data: list[Path],
+    out: Path,
+    steps: int,
+    cache: Path,
+    threads: int = 1,
+    progress: bool = True,
+    frames: int = 8,
+    lr: float = 1e-3,
+    weight_decay: float = 0.05,
+    seed: int = 0,
+) -> Path:
+    """Train config `config`'s image encoder on the STT episodes of `data` for `steps` steps of `frames` frames
+    (every view of each) and write it to `out` in PE's layout; returns `out`."""
+    if steps < 1 or frames < 1:
+        raise ValueError(f"steps and frames: expected >= 1, got {steps} and {frames}")
+    torch.set_num_threads(threads)
+    cfg = get_config(config)
+    store = EpisodeStore(data, cache, splits=_SPLITS)
     sampler = FrameSampler(store, cfg)
-    torch.manual_seed(args.seed)
+    torch.manual_seed(seed)
     encoder = VisionTransformer(cfg.vision)  # PE-style init (pe.init_weights), seeded above
     head = nn.Linear(cfg.vision.width, 1)
     nn.init.zeros_(head.weight)
     nn.init.constant_(head.bias, -3.0)  # the cover prior: about 4 % of tokens hold the person
     params = [*encoder.parameters(), *head.parameters()]
-    optimizer = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
-    scheduler = cosine_schedule(optimizer, args.steps, warmup_steps=args.steps // 20)
+    optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+    scheduler = cosine_schedule(optimizer, steps, warmup_steps=steps // 20)
     # A fixed report batch, drawn apart from the training draws but from the same episodes (not a held-out set).
-    fixed = sampler.sample(args.seed + 1, 0, 16)
+    fixed = sampler.sample(seed + 1, 0, 16)
     history = []
-    bar = tqdm(range(args.steps), desc="uss-pretrain-vision", unit="step", disable=args.no_progress, mininterval=2)
+    bar = tqdm(range(steps), desc="encoder pretraining", unit="step", disable=not progress, mininterval=2)
     encoder.train()
     for step in bar:
-        images, cover = sampler.sample(args.seed, step, args.frames)
+        images, cover = sampler.sample(seed, step, frames)
         loss = cover_loss(encoder, head, images, cover)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -122,43 +111,22 @@ def run(args: argparse.Namespace) -> Path:
         probe = float(cover_loss(encoder, head, *fixed))
         cover = fixed[1]
         prior = float(F.binary_cross_entropy(cover.mean().clamp(1e-4, 1 - 1e-4).expand_as(cover), cover))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
     state = {f"visual.{k}": v for k, v in encoder.state_dict().items()}
     meta = {
         "config": cfg.name,
-        "steps": args.steps,
-        "frames_per_step": args.frames,
-        "seed": args.seed,
+        "steps": steps,
+        "frames_per_step": frames,
+        "seed": seed,
         "data": store.summary(),
         "fixed_batch_bce": probe,
         "fixed_batch_bce_constant": prior,
     }
-    torch.save({"state_dict": state, "uss_meta": json.dumps(meta)}, args.out)
-    args.out.with_suffix(".history.jsonl").write_text("".join(json.dumps(h) + "\n" for h in history))
-    plot_curves(
-        history, args.out.with_suffix(".curves.png"), title=f"{args.out.name}: person-cover BCE", terms=("loss", "lr")
-    )
+    torch.save({"state_dict": state, "uss_meta": json.dumps(meta)}, out)
+    out.with_suffix(".history.jsonl").write_text("".join(json.dumps(h) + "\n" for h in history))
+    plot_curves(history, out.with_suffix(".curves.png"), title=f"{out.name}: person-cover BCE", terms=("loss", "lr"))
     print(
-        f"uss-pretrain-vision: cover BCE on a fixed batch {probe:.4f} (constant prior {prior:.4f}); wrote {args.out}",
+        f"encoder pretraining: cover BCE on a fixed batch {probe:.4f} (constant prior {prior:.4f}); wrote {out}",
         file=sys.stderr,
     )
-    return args.out
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    for name in ("steps", "frames", "threads"):
-        if getattr(args, name) < 1:
-            parser.error(f"--{name}: expected >= 1, got {getattr(args, name)}")
-    try:
-        run(args)
-    except (ValueError, FileNotFoundError, FileExistsError) as exc:
-        print(f"uss-pretrain-vision: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    sys.exit(main())
+    return out
