@@ -8,7 +8,7 @@
 # report exists; at the end every report is pooled per cell into OUT_DIR/summary.{md,json} (uss-eval-summary).
 # Why a script: the README's evaluation tables are many such blocks, and they should be rerun exactly.
 # PORT (default 8790), EPISODES (default 10) and SERVE_ARGS (more uss-serve arguments, split on spaces, e.g.
-# "--command-feed zeros") come from the environment.
+# "--max-yaw-rate 0.8") come from the environment.
 set -euo pipefail
 source "$(dirname "$0")/serve_model.sh"
 

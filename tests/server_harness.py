@@ -33,8 +33,9 @@ from uss_client import protocol as P
 
 from uss_serve import core
 from uss_serve.model_config import USSConfig, default_intrinsics, default_poses
-from uss_serve.settings import DEFAULT_MODEL, VelocityLimits
+from uss_serve.settings import DEFAULT_MODEL
 from uss_serve.tokenizer import ClipTokenizer
+from uss_serve.velocity import VelocityLimits
 
 READY_LINE = re.compile(r"^uss-serve ready: .* listening on https?://([^ ]+):(\d+) ")
 START_TIMEOUT_S = 120.0
@@ -222,8 +223,6 @@ class Reference:
             "poses": self.poses[None],
             "geometry_valid": np.array([self.geometry]),
         }
-        if self.cfg.command_input:  # the command sent last, zeros before the first (and after reset / re-prompt)
-            feeds["last_command"] = np.asarray(np.zeros(3) if self.command is None else self.command, np.float32)[None]
         names = [o.name for o in self.step_g.get_outputs()]
         return dict(zip(names, self.step_g.run(names, feeds), strict=True))
 

@@ -90,12 +90,12 @@ def test_a_summary_of_two_models_is_refused(tmp_path):
 
 def test_serve_args_reach_uss_serve(tmp_path):
     """SERVE_ARGS are uss-serve's own arguments: a wrong one stops the script before any episode runs."""
-    env = {**os.environ, "PORT": str(free_port()), "SERVE_ARGS": "--command-feed sometimes"}
+    env = {**os.environ, "PORT": str(free_port()), "SERVE_ARGS": "--device tpu"}
     command = ["bash", str(SCRIPTS / "evaluate_model.sh"), str(DEFAULT_MODEL), str(tmp_path / "e"), "stt:box:1000007"]
     done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode != 0 and "uss-serve exited before it was ready" in done.stderr
-    assert "invalid choice: 'sometimes'" in (tmp_path / "e" / "serve.log").read_text()
+    assert "invalid choice: 'tpu'" in (tmp_path / "e" / "serve.log").read_text()
     assert not list((tmp_path / "e").glob("*.json"))
     # the folder now belongs to those arguments: a rerun with others would pool unlike reports, so it is refused
     other = subprocess.run(command, env={**env, "SERVE_ARGS": ""}, capture_output=True, text=True, timeout=300)
-    assert other.returncode == 2 and "was evaluated with SERVE_ARGS='--command-feed sometimes'" in other.stderr
+    assert other.returncode == 2 and "was evaluated with SERVE_ARGS='--device tpu'" in other.stderr

@@ -290,9 +290,9 @@ def _strings(value):
 
 
 def test_provenance_for_clients_keeps_file_names_only():
-    from uss_serve.sessions import _public
+    from uss_serve.model_metadata import public_provenance
 
-    got = _public(
+    got = public_provenance(
         {
             "source": "/home/me/runs/uss.pt",
             "recipe": {"data": ["/work/runs/data", "C:\\runs\\dagger"]},

@@ -12,10 +12,12 @@ from uss_client import protocol as P
 from uss_client.protocol import ProtocolError
 
 from uss_serve import core
+from uss_serve.dead_reckoning import dead_reckon
 from uss_serve.engine import Engine
 from uss_serve.prompt_encoding import parse_prompt
-from uss_serve.settings import VelocityLimits
-from uss_serve.stepping import StepRequest, TrackState, dead_reckon, jpeg_size, parse_frames
+from uss_serve.step_parsing import StepRequest, jpeg_size, parse_frames
+from uss_serve.track_state import TrackState
+from uss_serve.velocity import VelocityLimits
 
 
 @pytest.fixture(scope="module")

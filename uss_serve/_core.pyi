@@ -27,8 +27,8 @@ def set_num_threads(n: int) -> None:
     """Let the kernels use `n` threads (1..256). 1 (the default) runs all work on the calling thread.
 
     With n > 1, multi-view preprocessing spreads views, and roi_align spreads boxes, over a private pool
-    of n threads (rayon's global pool is never used). On a 2-core machine beside ONNX Runtime keep
-    n + ORT's intra-op threads <= the core count. Raises ValueError for n outside 1..256.
+    of n threads (rayon's global pool is never used). Beside ONNX Runtime keep n + ORT's intra-op threads
+    <= the core count. Raises ValueError for n outside 1..256.
     """
 
 def get_num_threads() -> int:

@@ -3,28 +3,34 @@
 Order at start: the engine is loaded (by the CLI, so load errors exit before binding; or here), the app
 accepts connections at once (liveness answers), the warm-up runs on the inference worker, and only then
 does readiness turn 200 and sessions open. `on_ready(engine, seconds)` lets the CLI print its line.
+
+`app.state` holds, for the lifetime of the app: `settings`, `engine`, `metrics`, `worker` (the inference
+thread), `sessions` (the SessionManager) and `operations` (what the transports call). Every error reaches a
+client as {code, message} through the handlers installed here.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 from collections.abc import Callable
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.types import ASGIApp, Receive, Scope, Send
 from uss_client import protocol as P
 from uss_client.protocol import ProtocolError
 
-from uss_serve import __version__, http_api, ws
+from uss_serve import __version__, http_monitoring, http_sessions, ws_stream
+from uss_serve.auth import BearerAuth
 from uss_serve.engine import Engine
 from uss_serve.errors import internal_error
+from uss_serve.http_codec import error_response
+from uss_serve.inference_worker import InferenceWorker
 from uss_serve.metrics import Metrics
-from uss_serve.sessions import SessionManager
+from uss_serve.protocol_operations import ProtocolOperations
+from uss_serve.session_manager import SessionManager
 from uss_serve.settings import Settings
 
 log = logging.getLogger("uss_serve")
@@ -35,35 +41,6 @@ waypoints and a velocity command out. Protocol version {P.PROTOCOL_VERSION}; doc
 The streaming API is the WebSocket `{P.WS_PATH}` (msgpack); the HTTP routes below carry the same messages."""
 
 
-class BearerAuth:
-    """Pure ASGI middleware: with a token set, every HTTP request needs `Authorization: Bearer <token>`.
-
-    WebSocket handshakes pass through: the stream handler answers them with a structured error message.
-    """
-
-    def __init__(self, app: ASGIApp, token: str | None) -> None:
-        self.app = app
-        self.token = token
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] == "http" and self.token is not None:
-            headers = dict(scope.get("headers") or [])
-            header = headers.get(b"authorization", b"").decode("latin-1")
-            if not ws.bearer_ok(header, self.token):
-                err = ProtocolError("unauthorized", "this server needs 'Authorization: Bearer <token>'")
-                body = json.dumps(err.to_message()).encode()
-                await send(
-                    {
-                        "type": "http.response.start",
-                        "status": err.http_status,
-                        "headers": [(b"content-type", b"application/json"), (b"www-authenticate", b"Bearer")],
-                    }
-                )
-                await send({"type": "http.response.body", "body": body})
-                return
-        await self.app(scope, receive, send)
-
-
 def create_app(
     settings: Settings | None = None,
     engine: Engine | None = None,
@@ -72,40 +49,61 @@ def create_app(
     settings = settings or Settings()
     if engine is None:
         engine = Engine(settings.model, settings.device, settings.intra_op_threads)
+    app = FastAPI(
+        title="uss-serve",
+        version=__version__,
+        description=_DESCRIPTION,
+        lifespan=_lifespan(settings, engine, on_ready),
+    )
+    app.include_router(http_sessions.router)
+    app.include_router(http_monitoring.router)
+    app.include_router(ws_stream.router)
+    app.add_middleware(BearerAuth, token=settings.token)
+    _add_error_handlers(app)
+    return app
 
+
+def _lifespan(settings: Settings, engine: Engine, on_ready: Callable[[Engine, float], None] | None):
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
-        metrics = Metrics()
-        manager = SessionManager(engine, settings, metrics)
-        app.state.manager = manager
-        manager.start_reaper()
-
-        async def warm_up() -> None:
-            try:
-                seconds = await manager.worker.submit(fn=engine.warm_up)
-            except Exception as exc:
-                internal_error(exc, "warm-up")
-                return
-            manager.ready = True
-            metrics.ready.set(1)
-            if on_ready is not None:
-                on_ready(engine, seconds)
-
-        warming = asyncio.create_task(warm_up())
+        state = app.state
+        state.settings, state.engine, state.metrics = settings, engine, Metrics()
+        state.worker = InferenceWorker(engine, state.metrics, settings.batch_max)
+        state.sessions = SessionManager(engine, settings, state.metrics, state.worker)
+        state.operations = ProtocolOperations(engine, settings, state.metrics, state.sessions)
+        state.sessions.start_reaper()
+        warming = asyncio.create_task(_warm_up(state.operations, state.worker, on_ready))
         try:
             yield
         finally:
             warming.cancel()
-            await manager.shutdown()
+            state.sessions.stop_reaper()
+            await asyncio.get_running_loop().run_in_executor(None, state.worker.stop)
 
-    app = FastAPI(title="uss-serve", version=__version__, description=_DESCRIPTION, lifespan=lifespan)
-    app.include_router(http_api.router)
-    app.include_router(ws.router)
-    app.add_middleware(BearerAuth, token=settings.token)
+    return lifespan
+
+
+async def _warm_up(
+    ops: ProtocolOperations, worker: InferenceWorker, on_ready: Callable[[Engine, float], None] | None
+) -> None:
+    """Run every graph once on the worker; then the server is ready (a failed warm-up leaves it not ready)."""
+    try:
+        seconds = await worker.submit(fn=ops.engine.warm_up)
+    except Exception as exc:
+        internal_error(exc, "warm-up")
+        return
+    ops.ready = True
+    ops.metrics.ready.set(1)
+    if on_ready is not None:
+        on_ready(ops.engine, seconds)
+
+
+def _add_error_handlers(app: FastAPI) -> None:
+    """One error schema for every route: {code, message} with the code's HTTP status, never a traceback."""
 
     @app.exception_handler(ProtocolError)
     async def protocol_error(request: Request, exc: ProtocolError):
-        return http_api.error_response(request, exc)
+        return error_response(request, exc)
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException):
@@ -115,16 +113,14 @@ def create_app(
             err = ProtocolError("not_found", f"no route {request.url.path[:80]} (see /docs)")
         else:
             err = ProtocolError("bad_message", str(exc.detail)[:200])
-        return http_api.error_response(request, err)
+        return error_response(request, err)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError):
         first = exc.errors()[0] if exc.errors() else {}
         where = ".".join(str(x) for x in first.get("loc", ()))
-        return http_api.error_response(request, ProtocolError("bad_field", f"{where}: {first.get('msg', 'invalid')}"))
+        return error_response(request, ProtocolError("bad_field", f"{where}: {first.get('msg', 'invalid')}"))
 
     @app.exception_handler(Exception)
     async def unexpected(request: Request, exc: Exception):
-        return http_api.error_response(request, internal_error(exc, f"{request.method} {request.url.path[:80]}"))
-
-    return app
+        return error_response(request, internal_error(exc, f"{request.method} {request.url.path[:80]}"))

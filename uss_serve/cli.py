@@ -15,11 +15,11 @@ from uss_client import protocol as P
 from uss_serve import core
 from uss_serve.app import create_app
 from uss_serve.engine import Engine, ModelError
-from uss_serve.settings import COMMAND_FEEDS, DEFAULT_MODEL, Settings, VelocityLimits
+from uss_serve.settings import DEFAULT_MODEL, Settings
+from uss_serve.velocity import VelocityLimits
 
 
 def build_parser() -> argparse.ArgumentParser:
-    d, v = Settings(), VelocityLimits()
     p = argparse.ArgumentParser(
         prog="uss-serve",
         description="Serve a USS embodied-visual-tracking model: camera frames and a target prompt (text, point, "
@@ -28,6 +28,19 @@ def build_parser() -> argparse.ArgumentParser:
         "API docs at /docs. Protocol: docs/PROTOCOL.md.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
+    _add_server_args(p, Settings())
+    _add_velocity_args(p, VelocityLimits())
+    p.add_argument(
+        "--log-level",
+        default="warning",
+        choices=("debug", "info", "warning", "error"),
+        help="log level of the server and its HTTP layer",
+    )
+    return p
+
+
+def _add_server_args(p: argparse.ArgumentParser, d: Settings) -> None:
+    """The model, where it is served, who may connect, and how much it takes on."""
     p.add_argument(
         "--model",
         type=Path,
@@ -73,15 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=d.batch_max,
         help="step up to this many waiting sessions in one batched graph call (useful on a GPU)",
     )
-    p.add_argument(
-        "--command-feed",
-        default=d.command_feed,
-        choices=COMMAND_FEEDS,
-        help="what a model trained with uss-train --command-input reads as the previous velocity command: "
-        "'sent', the command this session sent last (as trained); 'zeros', none ever (its image pathway alone, "
-        "an evaluation ablation; docs/ARCHITECTURE.md, 'History dropout, and the target in a side camera'); other "
-        "models ignore it",
-    )
+
+
+def _add_velocity_args(p: argparse.ArgumentParser, v: VelocityLimits) -> None:
     lim = p.add_argument_group("velocity limits (robot frame: +x forward, +y left, +yaw counter-clockwise)")
     lim.add_argument("--max-forward", type=float, default=v.max_forward, help="m/s")
     lim.add_argument("--max-backward", type=float, default=v.max_backward, help="m/s (0 = never reverse)")
@@ -89,13 +96,6 @@ def build_parser() -> argparse.ArgumentParser:
     lim.add_argument("--max-yaw-rate", type=float, default=v.max_yaw_rate, help="rad/s")
     lim.add_argument("--max-linear-accel", type=float, default=None, help="m/s^2 (default: no limit)")
     lim.add_argument("--max-yaw-accel", type=float, default=None, help="rad/s^2 (default: no limit)")
-    p.add_argument(
-        "--log-level",
-        default="warning",
-        choices=("debug", "info", "warning", "error"),
-        help="log level of the server and its HTTP layer",
-    )
-    return p
 
 
 def _settings(args: argparse.Namespace) -> Settings:
@@ -121,7 +121,6 @@ def _settings(args: argparse.Namespace) -> Settings:
         max_payload_bytes=args.max_payload_bytes,
         batch_max=args.batch_max,
         velocity=limits,
-        command_feed=args.command_feed,
     )
 
 

@@ -84,7 +84,7 @@ class Engine:
         self._prompt = self._load_beside(path, graphs, "prompt", opts, providers)
         self.providers = self._step.get_providers()
 
-        self._check_contract(self._step, mc.step_inputs(self.config), mc.STEP_OUTPUTS, "step")
+        self._check_contract(self._step, mc.STEP_INPUTS, mc.STEP_OUTPUTS, "step")
         self._check_contract(self._text, mc.TEXT_INPUTS, mc.TEXT_OUTPUTS, "text")
         self._check_contract(self._prompt, mc.PROMPT_INPUTS, mc.PROMPT_OUTPUTS, "prompt")
         self.preprocess = self._read_preprocess()
@@ -163,7 +163,7 @@ class Engine:
         return dict(zip(names, session.run(names, feeds), strict=True))
 
     def step(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """Step graph: step_inputs(config) -> waypoints [b, m, 2], presence_logits [b, v], frame_tokens [b, v, p, c]."""
+        """Step graph: STEP_INPUTS -> waypoints [b, m, 2], presence_logits [b, v], frame_tokens [b, v, p, c]."""
         return self._run(self._step, feeds)
 
     def text(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import logging
 
+from uss_client import codec
 from uss_client.protocol import ProtocolError
 
-__all__ = ["ProtocolError", "internal_error", "as_protocol_error"]
+__all__ = ["ProtocolError", "internal_error", "as_protocol_error", "codec_error"]
 
 log = logging.getLogger("uss_serve")
 
@@ -27,3 +28,9 @@ def as_protocol_error(exc: BaseException, context: str) -> ProtocolError:
     if isinstance(exc, ProtocolError):
         return exc
     return internal_error(exc, context)
+
+
+def codec_error(exc: codec.CodecError) -> ProtocolError:
+    """A msgpack decoding failure as the client hears it: `bad_array` for array fields, else `bad_message`."""
+    code = "bad_array" if "array" in str(exc) or "dtype" in str(exc) else "bad_message"
+    return ProtocolError(code, str(exc))

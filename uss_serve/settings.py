@@ -12,9 +12,6 @@ from uss_serve.velocity import VelocityLimits
 DEFAULT_MODEL = Path(__file__).parent / "models" / "uss-tiny.onnx"
 
 
-COMMAND_FEEDS = ("sent", "zeros")
-
-
 @dataclass(frozen=True)
 class Settings:
     """Everything `uss-serve` can be told. Field comments are the CLI's help texts."""
@@ -32,15 +29,8 @@ class Settings:
     max_payload_bytes: int = 32 * 1024 * 1024  # largest accepted message (three raw 1280x720 frames are 8.3 MB)
     batch_max: int = 1  # >1: step up to this many sessions in one batched graph call (GPU)
     velocity: VelocityLimits = VelocityLimits()
-    # What a model that reads the previous command (cfg.command_input) is fed: "sent", the command this session
-    # sent last (as it was trained); "zeros", none ever (its image pathway alone, as on a training frame whose
-    # command was dropped: the ablation of docs/ARCHITECTURE.md, "History dropout, and the target in a side
-    # camera"). Other models ignore it.
-    command_feed: str = "sent"
 
     def __post_init__(self) -> None:
-        if self.command_feed not in COMMAND_FEEDS:
-            raise ValueError(f"command_feed must be one of {COMMAND_FEEDS}, got {self.command_feed!r}")
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
         checks = {

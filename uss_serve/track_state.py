@@ -3,7 +3,7 @@
 Dims: b batch, v views, s memory slots, p tokens per view, c planner width, l prompt length, m waypoints,
 k waypoints left in a fallback plan, h/w model input pixels, H/W frame pixels.
 
-Everything here runs on the inference worker thread, one session at a time (sessions.py orders the calls);
+Everything here runs on the inference worker thread, one session at a time (`Session` orders the calls);
 nothing here touches the event loop. A step is split into `prepare` (checks, decode, preprocess, feeds) and
 `finish` (memory push, fallback, velocity) so that the worker can run the graph on several sessions'
 feeds at once (batching); the single-session path is `prepare` -> `Engine.step` -> `finish`.
@@ -13,153 +13,27 @@ Robot frame: +x forward, +y left, +yaw counter-clockwise; metres, seconds, radia
 
 from __future__ import annotations
 
-import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from uss_client import protocol as P
-from uss_client.protocol import ProtocolError, as_array, check_type, require
+from uss_client.protocol import ProtocolError
 
 from uss_serve import core
 from uss_serve import model_config as mc
+from uss_serve.dead_reckoning import dead_reckon
 from uss_serve.engine import Engine
 from uss_serve.prompt_encoding import EncodedPrompt, PromptSpec, encode
+from uss_serve.step_parsing import StepRequest
 from uss_serve.velocity import VelocityLimits, plan_to_velocity
 
 PRESENCE_THRESHOLD = 0.5  # paper: fall back when every view's presence probability is below this
-JPEG_SOI = b"\xff\xd8"  # every JPEG starts with this marker; cheap early refusal of other bytes
-MAX_FRAME_SIDE = 4096  # pixels; bounds decode memory (a small JPEG can claim 32k x 32k) and covers 4K cameras
-_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame markers carry the size
-
-
-def jpeg_size(data: bytes) -> tuple[int, int] | None:
-    """(H, W) from a JPEG's start-of-frame header without decoding, or None if no header is found."""
-    i = 2
-    while i + 9 <= len(data):
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
-        length = int.from_bytes(data[i + 2 : i + 4], "big")
-        if marker in _SOF_MARKERS:
-            return int.from_bytes(data[i + 5 : i + 7], "big"), int.from_bytes(data[i + 7 : i + 9], "big")
-        i += 2 + length
-    return None
 
 
 def _ms(seconds: float) -> float:
     return round(seconds * 1000.0, 3)
-
-
-# --- parsing on the event loop (cheap, before any queueing) ------------------------------------------------
-
-
-@dataclass
-class StepRequest:
-    """A step (or the frames of a start / re-prompt), checked for form."""
-
-    frames: list[np.ndarray | bytes]  # one per view: uint8 [H, W, 3] RGB or JPEG bytes
-    timestamp: float  # seconds, robot clock
-    seq: int
-    epoch: int | None  # None for start / re-prompt (they open the epoch)
-    received: float = field(default_factory=time.perf_counter)  # server clock, for queue_ms / total_ms
-    request_id: Any = None
-
-
-def parse_frames(value: Any, views: int) -> list[np.ndarray | bytes]:
-    check_type(value, P.F_FRAMES, list)
-    if len(value) != views:
-        raise ProtocolError("bad_shape", f"frames must hold one frame per view ({views}), got {len(value)}")
-    frames: list[np.ndarray | bytes] = []
-    for i, frame in enumerate(value):
-        if isinstance(frame, bytes):
-            if not frame.startswith(JPEG_SOI):
-                raise ProtocolError("bad_image", f"frames[{i}] bytes are not JPEG (no FF D8 start marker)")
-            size = jpeg_size(frame)
-            if size is not None and max(size) > MAX_FRAME_SIDE:
-                raise ProtocolError(
-                    "bad_image",
-                    f"frames[{i}] is a {size[1]}x{size[0]} JPEG; the largest side accepted is {MAX_FRAME_SIDE} pixels",
-                )
-            frames.append(frame)
-            continue
-        if isinstance(frame, list):  # JSON body
-            frame = as_array(frame, f"frames[{i}]", np.uint8, (None, None, 3))
-        if not isinstance(frame, np.ndarray):
-            raise ProtocolError(
-                "bad_image",
-                f"frames[{i}] must be a uint8 [H, W, 3] RGB array or JPEG bytes, got {type(frame).__name__}",
-            )
-        if frame.dtype != np.uint8:
-            raise ProtocolError("bad_dtype", f"frames[{i}] must have dtype uint8 (RGB levels), got {frame.dtype}")
-        if (
-            frame.ndim != 3
-            or frame.shape[2] != 3
-            or not 1 <= min(frame.shape[:2]) <= max(frame.shape[:2]) <= MAX_FRAME_SIDE
-        ):
-            raise ProtocolError(
-                "bad_shape",
-                f"frames[{i}] must have shape [H, W, 3] (RGB, sides 1..{MAX_FRAME_SIDE}), got {list(frame.shape)}",
-            )
-        frames.append(frame)
-    return frames
-
-
-def parse_step(msg: dict[str, Any], views: int, received: float, opening: bool = False) -> StepRequest:
-    """A step message's frames, timestamp, seq and epoch; `opening` for start / re-prompt (no epoch)."""
-    where = msg.get(P.F_TYPE, "message")
-    frames = parse_frames(require(msg, P.F_FRAMES, list, where=where), views)
-    timestamp = float(require(msg, P.F_TIMESTAMP, (int, float), where=where))
-    if not math.isfinite(timestamp):
-        raise ProtocolError("bad_field", f"{where} field 'timestamp' must be finite seconds, got {timestamp}")
-    if opening:
-        seq = P.optional(msg, P.F_SEQ, int, default=0, where=where)
-        epoch = None
-    else:
-        seq = require(msg, P.F_SEQ, int, where=where)
-        epoch = require(msg, P.F_EPOCH, int, where=where)
-    return StepRequest(frames, timestamp, seq, epoch, received, msg.get(P.F_ID))
-
-
-def parse_geometry(msg: dict[str, Any], views: int) -> tuple[np.ndarray | None, np.ndarray | None]:
-    intr, poses = msg.get(P.F_INTRINSICS), msg.get(P.F_POSES)
-    if (intr is None) != (poses is None):
-        raise ProtocolError("missing_field", "intrinsics and poses must be given together (the 3D code needs both)")
-    if intr is None:
-        return None, None
-    intr = as_array(intr, P.F_INTRINSICS, np.float32, (views, 4), allow_cast=True)
-    poses = as_array(poses, P.F_POSES, np.float32, (views, 7), allow_cast=True)
-    if not np.all(intr[:, :2] > 0):
-        raise ProtocolError("bad_field", "intrinsics fx and fy must be > 0 pixels")
-    norms = np.linalg.norm(poses[:, 3:], axis=1)
-    if not np.all(np.abs(norms - 1) < 1e-3):
-        raise ProtocolError("bad_field", f"poses quaternions (qw, qx, qy, qz) must be unit length, got norms {norms}")
-    return intr, poses
-
-
-def dead_reckon(points: np.ndarray, command, dt: float) -> np.ndarray:
-    """Points [k, 2] of the robot frame of dt seconds ago, in the robot frame now.
-
-    The robot is taken to have driven `command` = (vx m/s, vy m/s, yaw rate rad/s), constant, for dt seconds
-    (exact SE(2) integration); a point p of the old frame is R(-dtheta) (p - d) in the new one.
-    """
-    vx, vy, wz = (float(c) for c in command)
-    theta = wz * dt
-    if abs(wz) < 1e-9:
-        dx, dy = vx * dt, vy * dt
-    else:
-        dx = (vx * math.sin(theta) - vy * (1 - math.cos(theta))) / wz
-        dy = (vx * (1 - math.cos(theta)) + vy * math.sin(theta)) / wz
-    c, s = math.cos(theta), math.sin(theta)
-    rel = np.asarray(points, np.float64) - np.array([dx, dy])
-    return np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], axis=1)
-
-
-# --- the session's model state ---------------------------------------------------------------------------
 
 
 @dataclass
@@ -174,13 +48,11 @@ class Prepared:
 class TrackState:
     """Memory bank, prompt, geometry, previous plan and command of one session."""
 
-    def __init__(self, engine: Engine, limits: VelocityLimits, command_feed: str = "sent") -> None:
-        """command_feed: what a model with cfg.command_input reads (Settings.command_feed)."""
+    def __init__(self, engine: Engine, limits: VelocityLimits) -> None:
         cfg = engine.config
         self.engine = engine
         self.cfg = cfg
         self.limits = limits
-        self.command_feed = command_feed
         self.bank = core.MemoryBank(cfg.views, cfg.memory_length, cfg.num_tokens, cfg.dim, "float32")
         self.images = np.empty((1, cfg.views, 3, cfg.image_size, cfg.image_size), np.float32)  # reused buffer
         self.prompt: EncodedPrompt | None = None
@@ -190,8 +62,8 @@ class TrackState:
         self.epoch = 0
         self.seq = -1  # last stepped seq of this epoch
         self.timestamp: float | None = None  # robot clock of the last stepped frames
-        self.plan: np.ndarray | None = None  # f32 [k, 2], the plan the last command came from
-        self.command: np.ndarray | None = None  # f64 [3], the last command (vx, vy, yaw rate)
+        self.plan: np.ndarray | None = None  # f32 [k, 2] metres, robot frame of the last step: the last command's plan
+        self.command: np.ndarray | None = None  # f64 [3], the last command (vx, vy m/s, yaw rate rad/s)
         self.dropped = 0
         self.steps = 0
 
@@ -232,17 +104,7 @@ class TrackState:
             "intrinsics": self.intrinsics[None],
             "poses": self.poses[None],
             "geometry_valid": np.array([self.geometry_valid]),
-            **self._command_feed(),
         }
-
-    def _command_feed(self) -> dict[str, np.ndarray]:
-        """A model with cfg.command_input reads the velocity command this session sent last ([1, 3]: vx, vy m/s,
-        yaw rate rad/s, robot frame); zeros before the first one and after a reset or re-prompt, as in training
-        (an episode's first frame). With command_feed "zeros", zeros always (the model's image pathway alone)."""
-        if not self.engine.config.command_input:
-            return {}
-        last = np.zeros(3) if self.command is None or self.command_feed == "zeros" else self.command
-        return {mc.LAST_COMMAND: np.asarray(last, dtype=np.float32)[None]}
 
     def prepare(self, request: StepRequest) -> Prepared:
         """Checks against the session's epoch and order, then decode and preprocess. Raises ProtocolError."""

@@ -1,9 +1,8 @@
-"""WebSocket transport: /v1/stream, msgpack messages (uss_client.protocol)."""
+"""WebSocket transport: /v1/stream, msgpack messages (uss_client.protocol), one `StreamConnection` per client."""
 
 from __future__ import annotations
 
 import asyncio
-import hmac
 import logging
 import time
 from typing import Any
@@ -13,20 +12,13 @@ from uss_client import codec
 from uss_client import protocol as P
 from uss_client.protocol import ProtocolError
 
-from uss_serve.errors import as_protocol_error
-from uss_serve.sessions import Session, SessionManager
+from uss_serve.auth import bearer_ok
+from uss_serve.errors import as_protocol_error, codec_error
+from uss_serve.protocol_operations import ProtocolOperations, echo_id
+from uss_serve.session import Session
 
 log = logging.getLogger("uss_serve")
 router = APIRouter()
-
-
-def bearer_ok(header: str | None, token: str | None) -> bool:
-    """True when no token is required, or `header` is 'Bearer <token>' (constant-time comparison)."""
-    if token is None:
-        return True
-    if not header or not header.startswith("Bearer "):
-        return False
-    return hmac.compare_digest(header[len("Bearer ") :].encode(), token.encode())
 
 
 class StreamConnection:
@@ -40,18 +32,17 @@ class StreamConnection:
     4. Finally: stop the tasks; the session (if any) stays open for `resume` until its idle timeout.
     """
 
-    def __init__(self, ws: WebSocket, manager: SessionManager) -> None:
+    def __init__(self, ws: WebSocket, ops: ProtocolOperations) -> None:
         self.ws = ws
-        self.manager = manager
-        self.metrics = manager.metrics
+        self.ops = ops
+        self.metrics = ops.metrics
         self.session: Session | None = None
         self._out: asyncio.Queue[dict[str, Any] | None] = asyncio.Queue()
         self._tasks: set[asyncio.Task] = set()
 
     async def run(self) -> None:
         await self.ws.accept()
-        settings = self.manager.settings
-        if not bearer_ok(self.ws.headers.get("authorization"), settings.token):
+        if not bearer_ok(self.ws.headers.get("authorization"), self.ops.settings.token):
             err = ProtocolError("unauthorized", "this server needs 'Authorization: Bearer <token>' on the handshake")
             self.metrics.errors.labels(code=err.code).inc()
             await self.ws.send_bytes(codec.packb(err.to_message()))
@@ -60,7 +51,7 @@ class StreamConnection:
         self.metrics.connections.inc()
         writer = asyncio.create_task(self._write())
         try:
-            await self._out.put(self.manager.metadata())
+            await self._out.put(self.ops.metadata())
             await self._read()
         except WebSocketDisconnect:
             pass
@@ -90,32 +81,15 @@ class StreamConnection:
         self._out.put_nowait(err.to_message(**extra))
 
     async def _read(self) -> None:
-        limit = self.manager.settings.max_payload_bytes
         while True:
             event = await self.ws.receive()
             if event["type"] == "websocket.disconnect":
                 raise WebSocketDisconnect(event.get("code", 1000))
             received = time.perf_counter()
-            data = event.get("bytes")
-            if data is None:
-                self._send_error(ProtocolError("bad_message", "send binary frames holding msgpack maps, not text"))
-                continue
-            if len(data) > limit:
-                self._send_error(
-                    ProtocolError(
-                        "payload_too_large",
-                        f"message of {len(data)} bytes; the limit is {limit} bytes (send JPEG frames, or fewer views)",
-                    )
-                )
-                continue
             try:
-                msg = codec.unpackb(data, max_bytes=limit)
-            except codec.CodecError as exc:
-                code = "bad_array" if "array" in str(exc) or "dtype" in str(exc) else "bad_message"
-                self._send_error(ProtocolError(code, str(exc)))
-                continue
-            if not isinstance(msg, dict) or not isinstance(msg.get(P.F_TYPE), str):
-                self._send_error(ProtocolError("bad_message", "a message must be a map with a str 'type' field"))
+                msg = self._decode(event.get("bytes"))
+            except ProtocolError as err:  # answered; the connection stays open for the next message
+                self._send_error(err)
                 continue
             kind = msg[P.F_TYPE]
             self.metrics.requests.labels(transport="ws", type=kind if kind in P.CLIENT_TYPES else "unknown").inc()
@@ -124,52 +98,76 @@ class StreamConnection:
             except Exception as exc:  # answered; the connection stays open for the next message
                 self._send_error(as_protocol_error(exc, f"a {kind[:40]} message"), msg)
 
-    def _dispatch(self, kind: str, msg: dict[str, Any], received: float) -> None:
-        if not self.manager.ready:
-            raise ProtocolError("not_ready", "the model is still warming up; retry in a moment")
-        if kind == P.START:
-            if self.session is not None and not self.session.closed and self.session.owner is self:
-                raise ProtocolError(
-                    "session_open",
-                    f"session {self.session.id} is open on this connection; "
-                    "close it or use prompt to change the target",
-                )
-            self._spawn(self._start(msg, received), msg)
-        elif kind == P.RESUME:
-            session = self.manager.get(msg.get(P.F_SESSION_ID), msg.get(P.F_SECRET))
-            self._bind(session)
-            st = session.state
-            self._out.put_nowait(
-                self._echo(
-                    {
-                        P.F_TYPE: P.RESUMED,
-                        P.F_SESSION_ID: session.id,
-                        P.F_EPOCH: st.epoch,
-                        P.F_SEQ: st.seq,
-                        P.F_TIMESTAMP: st.timestamp,
-                        P.R_DROPPED: st.dropped,
-                    },
-                    msg,
-                )
+    def _decode(self, data: bytes | None) -> dict[str, Any]:
+        """One binary frame as a protocol message: a msgpack map with a str 'type' field, within the size limit."""
+        limit = self.ops.settings.max_payload_bytes
+        if data is None:
+            raise ProtocolError("bad_message", "send binary frames holding msgpack maps, not text")
+        if len(data) > limit:
+            raise ProtocolError(
+                "payload_too_large",
+                f"message of {len(data)} bytes; the limit is {limit} bytes (send JPEG frames, or fewer views)",
             )
+        try:
+            msg = codec.unpackb(data, max_bytes=limit)
+        except codec.CodecError as exc:
+            raise codec_error(exc) from None
+        if not isinstance(msg, dict) or not isinstance(msg.get(P.F_TYPE), str):
+            raise ProtocolError("bad_message", "a message must be a map with a str 'type' field")
+        return msg
+
+    def _dispatch(self, kind: str, msg: dict[str, Any], received: float) -> None:
+        """Answer resume and close at once; run start, step, prompt and reset as tasks (they queue for the model)."""
+        self.ops.require_ready()
+        if kind == P.START:
+            self._start(msg, received)
+        elif kind == P.RESUME:
+            self._resume(msg)
         elif kind == P.STEP:
             session = self._current()
-            self._spawn(self.manager.step(session, msg, received), msg)
+            self._spawn(self.ops.step(session, msg, received), msg)
         elif kind == P.PROMPT:
-            self._spawn(self.manager.reprompt(self._current(), msg, received), msg)
+            self._spawn(self.ops.reprompt(self._current(), msg, received), msg)
         elif kind == P.RESET:
-            self._spawn(self.manager.reset(self._current(), msg), msg)
+            self._spawn(self.ops.reset(self._current(), msg), msg)
         elif kind == P.CLOSE:
-            session = self._current()
-            self.manager.close(session)
-            self.session = None
-            self._out.put_nowait(self._echo({P.F_TYPE: P.CLOSED, P.F_SESSION_ID: session.id}, msg))
+            self._close(msg)
         else:
             raise ProtocolError("unknown_type", f"message type {kind[:40]!r} is not one of {', '.join(P.CLIENT_TYPES)}")
 
-    async def _start(self, msg: dict[str, Any], received: float) -> dict[str, Any]:
-        _, reply = await self.manager.start(msg, received, bind=self._bind)
-        return reply
+    def _start(self, msg: dict[str, Any], received: float) -> None:
+        if self.session is not None and not self.session.closed and self.session.owner is self:
+            raise ProtocolError(
+                "session_open",
+                f"session {self.session.id} is open on this connection; close it or use prompt to change the target",
+            )
+
+        async def start() -> dict[str, Any]:
+            _, reply = await self.ops.start(msg, received, bind=self._bind)
+            return reply
+
+        self._spawn(start(), msg)
+
+    def _resume(self, msg: dict[str, Any]) -> None:
+        """Bind an open session to this connection (taking it from any other) and say where it stands."""
+        session = self.ops.sessions.get(msg.get(P.F_SESSION_ID), msg.get(P.F_SECRET))
+        self._bind(session)
+        st = session.state
+        reply = {
+            P.F_TYPE: P.RESUMED,
+            P.F_SESSION_ID: session.id,
+            P.F_EPOCH: st.epoch,
+            P.F_SEQ: st.seq,
+            P.F_TIMESTAMP: st.timestamp,
+            P.R_DROPPED: st.dropped,
+        }
+        self._out.put_nowait(echo_id(reply, msg))
+
+    def _close(self, msg: dict[str, Any]) -> None:
+        session = self._current()
+        self.ops.sessions.close(session)
+        self.session = None
+        self._out.put_nowait(echo_id({P.F_TYPE: P.CLOSED, P.F_SESSION_ID: session.id}, msg))
 
     def _bind(self, session: Session) -> None:
         session.owner = self
@@ -181,18 +179,12 @@ class StreamConnection:
             raise ProtocolError("no_session", "no session on this connection: send start (or resume) first")
         if session.closed:
             self.session = None
-            self.manager.get(session.id, session.secret)  # raises session_expired / unknown_session
+            self.ops.sessions.get(session.id, session.secret)  # raises session_expired / unknown_session
         if session.owner is not self:
             self.session = None
             raise ProtocolError("session_taken", f"session {session.id} was resumed on another connection")
         session.touch()
         return session
-
-    @staticmethod
-    def _echo(reply: dict[str, Any], msg: dict[str, Any]) -> dict[str, Any]:
-        if msg.get(P.F_ID) is not None:
-            reply[P.F_ID] = msg[P.F_ID]
-        return reply
 
     def _spawn(self, coro, msg: dict[str, Any]) -> None:
         async def run() -> None:
@@ -212,4 +204,4 @@ class StreamConnection:
 
 @router.websocket(P.WS_PATH)
 async def stream(ws: WebSocket) -> None:
-    await StreamConnection(ws, ws.app.state.manager).run()
+    await StreamConnection(ws, ws.app.state.operations).run()
