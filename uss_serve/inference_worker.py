@@ -49,6 +49,8 @@ class _Job:
 
 
 class InferenceWorker:
+    """The inference thread. Jobs run in submission order, except that a batch gathers waiting steps."""
+
     def __init__(self, engine: Engine, metrics: Metrics, batch_max: int = 1) -> None:
         self.engine = engine
         self.metrics = metrics

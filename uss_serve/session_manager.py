@@ -32,6 +32,8 @@ REMEMBERED_EXPIRED = 4096  # ids of expired sessions kept for the session_expire
 
 
 class SessionManager:
+    """The server's sessions by id, at most `max_sessions` of them; the reaper task ends idle ones."""
+
     def __init__(self, engine: Engine, settings: Settings, metrics: Metrics, worker: InferenceWorker) -> None:
         self.engine = engine
         self.settings = settings

@@ -136,18 +136,18 @@ class TrackState:
         """Postprocess one session's slice of the step outputs (batch axis of 1) into a result message."""
         t0 = time.perf_counter()
         request = prepared.request
-        waypoints = np.asarray(outputs["waypoints"][0], np.float32)  # [m, 2]
+        waypoints = np.asarray(outputs["waypoints"][0], np.float32)  # [m, 2] metres, robot frame, waypoint_dt apart
         logits = np.asarray(outputs["presence_logits"][0], np.float64)  # [v]
         presence = (1.0 / (1.0 + np.exp(-logits))).astype(np.float32)
         self.bank.push(outputs["frame_tokens"][0])  # [v, p, c]; push takes any layout, copies once into the ring
 
-        dt = None if self.timestamp is None else request.timestamp - self.timestamp
+        dt = None if self.timestamp is None else request.timestamp - self.timestamp  # seconds since the last step
         fallback = bool(np.all(presence < PRESENCE_THRESHOLD))
         if fallback:
             plan = self._fallback_plan(dt)
         else:
             plan = waypoints
-        command = self._velocity(plan, dt)
+        command = self._velocity(plan, dt)  # (vx, vy m/s, yaw rate rad/s)
 
         self.plan, self.command = plan, command
         self.seq, self.timestamp = request.seq, request.timestamp
@@ -210,14 +210,7 @@ class TrackState:
         timing = {"queue_ms": _ms(started - request.received)}
         sizes = self.decode_and_preprocess(request.frames, timing)
         t0 = time.perf_counter()
-        frame_tokens = None
-        if spec.kind != "text":
-            # Spatial prompts read this frame's projected tokens, which depend on neither the prompt nor the
-            # memory: one run with no prompt and every memory slot masked gives them.
-            l = self.cfg.prompt_length
-            feeds = self._feeds(np.zeros((l, self.cfg.dim), np.float32), np.zeros(l, bool))
-            feeds["memory_valid"] = np.zeros_like(feeds["memory_valid"])
-            frame_tokens = self.engine.step(feeds)["frame_tokens"][0]  # [v, p, c]
+        frame_tokens = None if spec.kind == "text" else self._unprompted_frame_tokens()
         prompt = encode(self.engine, spec, sizes[spec.view], frame_tokens)
         prompt_s = time.perf_counter() - t0
 
@@ -231,6 +224,17 @@ class TrackState:
         reply = self.finish(prepared, outputs, time.perf_counter() - t1)
         reply[P.R_TIMING]["prompt_ms"] = _ms(prompt_s)
         return reply
+
+    def _unprompted_frame_tokens(self) -> np.ndarray:
+        """This frame's projected tokens f32 [v, p, c], which spatial prompts (point, box, mask) pool from.
+
+        They depend on neither the prompt nor the memory: one run with no prompt and every memory slot masked
+        gives them.
+        """
+        l = self.cfg.prompt_length
+        feeds = self._feeds(np.zeros((l, self.cfg.dim), np.float32), np.zeros(l, bool))
+        feeds["memory_valid"] = np.zeros_like(feeds["memory_valid"])
+        return self.engine.step(feeds)["frame_tokens"][0]
 
     def _clear(self, new_epoch: bool) -> None:
         """Empty the memory (re-setting a mask prompt's anchor) and forget plan and command."""
