@@ -163,7 +163,7 @@ class Engine:
         return dict(zip(names, session.run(names, feeds), strict=True))
 
     def step(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """Step graph: step_inputs(config) -> waypoints [b, m, 2], presence_logits [b, v], frame_tokens [b, v, p, c]."""
+        """Step graph: STEP_INPUTS -> waypoints [b, m, 2], presence_logits [b, v], frame_tokens [b, v, p, c]."""
         return self._run(self._step, feeds)
 
     def text(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
