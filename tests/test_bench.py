@@ -1,6 +1,7 @@
 """`uss-bench` against a real `uss-serve`: a short run gives every prompt type's figures over both transports,
-with the in-process baseline, and writes its JSON, Markdown and PNG; without a model file the baseline is
-reported as not run instead of failing the benchmark. (Figures are checked for form, never for speed.)"""
+with the in-process baseline (the server package's, in a process of its own), and writes its JSON, Markdown and
+PNG; without a model file or without the server package the baseline is reported as not run instead of failing
+the benchmark. (Figures are checked for form, never for speed.)"""
 
 import json
 
@@ -8,6 +9,7 @@ import pytest
 from server_harness import ServerProcess, model_file
 from uss_client import protocol as P
 from uss_client.bench import main
+from uss_client.bench_baseline import BaselineUnavailable, InProcessBaseline
 
 
 @pytest.fixture(scope="module")
@@ -79,10 +81,39 @@ def test_baseline_checks_it_runs_the_servers_model(server):
     """The server sends clients its provenance with paths cut to file names; the baseline still recognises
     its own model file, and refuses another one."""
     import httpx
-    from uss_client.bench_baseline import Baseline, BaselineUnavailable
+
+    from uss_serve.inprocess_bench import Baseline, BaselineUnavailable
 
     served = httpx.get(server.http + P.HTTP_MODEL, timeout=30).json()["model"]
     Baseline(model_file(), threads=1, server_model=served)
     other = {**served, "provenance": {**served["provenance"], "seed": -1}}
     with pytest.raises(BaselineUnavailable, match="not the model the server runs"):
         Baseline(model_file(), threads=1, server_model=other)
+
+
+def test_baseline_process_refuses_another_model_and_uss_bench_says_why(server, tmp_path):
+    """The same check across the process boundary: the reason reaches the report."""
+    import httpx
+
+    metadata = httpx.get(server.http + P.HTTP_MODEL, timeout=30).json()
+    served = metadata["model"]
+    other = {**served, "provenance": {**served["provenance"], "seed": -1}}
+    with pytest.raises(BaselineUnavailable, match="not the model the server runs"):
+        InProcessBaseline(other, metadata["views"], (64, 48), None, model_file(), threads=1)
+
+
+def test_without_the_server_package_the_baseline_is_reported_not_run(server, tmp_path, monkeypatch):
+    """uss-bench looks for uss_serve with find_spec (never imports it); where it is absent, the report says so."""
+    import importlib.util
+
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "uss_serve" else find_spec(name, *a)
+    )
+    out = tmp_path / "bench"
+    flags = "--prompt point --transport ws --seconds 0.3 --warmup 0 --size 64x48 --quiet"
+    assert main(["--server", server.http, *flags.split(), "--model", str(model_file()), "--out", str(out)]) == 0
+    report = json.loads((out / "bench.json").read_text())
+    assert report["runs"][0]["steps"] > 0 and report["ratios"] == {}
+    assert not report["baseline"]["available"]
+    assert "the server package uss_serve is not installed in this environment" in report["baseline"]["reason"]

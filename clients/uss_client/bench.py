@@ -4,10 +4,11 @@
               --jpeg --model uss_serve/models/uss-tiny.onnx --out bench-results
 
 For every (transport, prompt type): K sessions step as fast as their replies come (bench_load.py), after a
-warm-up; then the same model and frames run in-process through ONNX Runtime (bench_baseline.py), so the
-report gives the server's overhead as a ratio. Writes bench.json, bench.md and bench.png to --out, and
-prints the Markdown table. Latency is the client's clock; the phase breakdown is the server's
-`server_timing`. Exit status: 0 measured, 2 bad arguments or no server, 3 every run failed.
+warm-up; then the same model and frames run in-process through ONNX Runtime, in a process of the server
+package's when it is installed here (bench_baseline.py), so the report gives the server's overhead as a ratio.
+Writes bench.json, bench.md and bench.png to --out, and prints the Markdown table. Latency is the client's
+clock; the phase breakdown is the server's `server_timing`. Exit status: 0 measured, 2 bad arguments or no
+server, 3 every run failed.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from uss_client import protocol as P
-from uss_client.bench_baseline import Baseline, BaselineUnavailable, cpu_count, find_model
+from uss_client.bench_baseline import BaselineUnavailable, InProcessBaseline
 from uss_client.bench_load import bench_prompt, encode_sets, run_http, run_ws, synthetic_frames
 from uss_client.bench_report import goals, machine, markdown, ratios, summarise_baseline, summarise_run, write_outputs
 from uss_client.cli_format import HelpFormatter
@@ -67,8 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--model",
         type=Path,
         default=None,
-        help="the server's model file, for the in-process baseline (default: the embedded model "
-        "when uss_serve is installed here)",
+        help="the server's model file, for the in-process baseline (default: the server package's embedded "
+        "model, when it is the one the server runs)",
     )
     p.add_argument(
         "--threads",
@@ -171,8 +172,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     prompts = list(P.PROMPT_TYPES) if args.prompt == "all" else [args.prompt]
     transports = ["http", "ws"] if args.transport == "both" else [args.transport]
     jpeg = JpegEncoder(args.jpeg_quality) if args.jpeg else None
-    decoded = synthetic_frames(views, size)
-    frames = encode_sets(decoded, jpeg)
+    frames = encode_sets(synthetic_frames(views, size), jpeg)  # the baseline process makes the same ones
 
     started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     host = machine()
@@ -190,8 +190,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         reason = "--no-baseline"
     else:
         try:
-            path = find_model(args.model, metadata["model"])
-            baseline_obj = Baseline(path, args.threads or cpu_count(), metadata["model"])
+            baseline_obj = InProcessBaseline(
+                metadata["model"], views, size, jpeg.quality if jpeg else None, args.model, args.threads
+            )
         except BaselineUnavailable as exc:
             reason = str(exc)
     per_run = args.warmup + args.seconds
@@ -219,11 +220,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     measured[transport, kind] += seconds
                 if baseline_obj is not None:
                     with progress.phase(f"in-process {kind}", per_run):
-                        base_results[kind].append(
-                            baseline_obj.run(kind, frames, args.seconds, args.warmup, decoded, args.min_steps)
-                        )
+                        try:
+                            base_results[kind].append(baseline_obj.run(kind, args.seconds, args.warmup, args.min_steps))
+                        except BaselineUnavailable as exc:  # the server runs go on; the report says why
+                            baseline_obj.close()
+                            baseline_obj, reason = None, str(exc)
     finally:
         progress.close()
+        if baseline_obj is not None:
+            baseline_obj.close()
     runs = [summarise_run(t, k, streams[t, k], measured[t, k], args.streams) for t in transports for k in prompts]
     baseline: dict[str, Any] = {"available": False, "reason": reason}
     if baseline_obj is not None:

@@ -1,4 +1,5 @@
-"""`uss-bench` results: figures per run, the goals of issue 5, and the JSON / Markdown / PNG outputs."""
+"""`uss-bench` results: figures per run, the throughput goals they are held to, and the JSON / Markdown / PNG
+outputs."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from uss_client import protocol as P
 from uss_client.bench_load import StreamStats
 
 SPATIAL = ("point", "box", "mask")
-# The issue's goals for the embedded default on two CPU cores with 3 views.
+# The throughput the server is built for: the embedded default model on two CPU cores with 3 views.
 GOAL_WS_FPS = 10.0  # steps/s per prompt type, per stream, over WebSocket
 GOAL_TEXT_GAP = 0.05  # text FPS within 5 % of the spatial prompts' mean
 GOAL_BASELINE_RATIO = 0.9  # WebSocket throughput over the in-process baseline
@@ -199,7 +200,7 @@ def markdown(report: dict[str, Any]) -> str:
             lines.append(f"| {r['prompt']} | {_f(r['fps'])} | {_f(lat['p50'])} | {_f(lat['p90'])} | {_f(lat['p99'])} |")
     else:
         lines.append(f"In-process baseline not run: {b.get('reason')}")
-    lines += ["", "Goals (issue 5):", ""]
+    lines += ["", "Goals (set for the embedded default model on two CPU cores with 3 views):", ""]
     for g in report["goals"]:
         lines.append(f"- [{'x' if g['met'] else ' '}] {g['goal']}: {g['value']}")
     errors = [(r["transport"], r["prompt"], e) for r in report["runs"] for e in r["errors"]]

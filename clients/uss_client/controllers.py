@@ -1,4 +1,4 @@
-"""Where velocity commands go: the log, a Unitree G1 (SDK2 Python bindings), or the simulator.
+"""Where velocity commands go: the log, a Unitree G1 (SDK2 Python bindings), or a plugin rig's robot (plugins.py).
 
 A command is (vx m/s, vy m/s, yaw rate rad/s) in the robot frame: +x forward, +y left, +yaw
 counter-clockwise. Controllers are called from the watchdog's thread only (watchdog.py), so a slow robot

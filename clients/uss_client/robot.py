@@ -32,6 +32,7 @@ from uss_client.connection import Backoff, OutageTooLong, SessionClient
 from uss_client.controllers import CommandLimits, Controller, LogController, UnitreeController
 from uss_client.drive import DriveLimits, drive, replay
 from uss_client.jpeg import FrameEncoder, JpegEncoder, JpegUnavailable
+from uss_client.plugins import Rig, open_rig
 from uss_client.prompting import build_prompt, parse_floats
 from uss_client.recording import Recorder, RecordError, read_records
 from uss_client.runlog import RunLog
@@ -86,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--jpeg-quality", type=int, default=85, help="JPEG quality of the frames sent (1..100)")
     src.add_argument("--raw", action="store_true", help="send raw uint8 RGB frames instead of JPEG")
 
-    sim = p.add_argument_group("simulator (--source sim)")
+    sim = p.add_argument_group("simulator (--source sim; needs the uss-sim package installed beside this one)")
     sim.add_argument("--sim-seed", type=int, default=0, help="episode seed")
     sim.add_argument("--sim-split", default="stt", help="EVT-Bench-style split: stt, dt or at")
     sim.add_argument("--sim-size", type=int, default=128, help="rendered view side, pixels")
@@ -158,11 +159,9 @@ def _per_view(values: list[str], count: int, name: str, views: int) -> np.ndarra
     return np.asarray(rows, np.float32)
 
 
-def open_source(args: argparse.Namespace, rig=None) -> FrameSource:
+def open_source(args: argparse.Namespace, rig: Rig | None = None) -> FrameSource:
     if args.source == "sim":
-        from uss_client.sim_adapter import SimSource
-
-        return SimSource(rig)
+        return rig.source()
     if args.source == "realsense":
         views = max(1, len(args.serial))
         poses = _per_view(args.camera_pose, 7, "--camera-pose", views)
@@ -181,15 +180,13 @@ def open_source(args: argparse.Namespace, rig=None) -> FrameSource:
     return source
 
 
-def open_controller(args: argparse.Namespace, rig=None) -> Controller:
+def open_controller(args: argparse.Namespace, rig: Rig | None = None) -> Controller:
     if args.controller == "unitree":
         return UnitreeController(args.network_interface)
     if args.controller == "sim":
         if rig is None:
             raise ValueError("--controller sim drives the simulated robot: use it with --source sim")
-        from uss_client.sim_adapter import SimController
-
-        return SimController(rig)
+        return rig.controller()
     return LogController(echo=args.log_level == "debug")
 
 
@@ -214,7 +211,7 @@ def check_args(args: argparse.Namespace) -> None:
         )
 
 
-def _prompt(args: argparse.Namespace, rig) -> dict:
+def _prompt(args: argparse.Namespace, rig: Rig | None) -> dict:
     if args.sim_prompt:
         if rig is None:
             raise ValueError("--sim-prompt takes the prompt from the simulated episode: use it with --source sim")
@@ -238,10 +235,10 @@ def run_robot(args: argparse.Namespace) -> int:
     try:
         try:
             check_args(args)
-            if args.source == "sim":
-                from uss_client.sim_adapter import SimRig
-
-                rig = SimRig(args.sim_seed, args.sim_split, views=args.sim_views, image_size=args.sim_size)
+            if args.source == "sim":  # a plugin source: the simulator registers it (uss_client.plugins)
+                rig = open_rig(
+                    "sim", seed=args.sim_seed, split=args.sim_split, views=args.sim_views, image_size=args.sim_size
+                )
             prompt = _prompt(args, rig)
             encoder = FrameEncoder(None if args.raw else JpegEncoder(args.jpeg_quality))
             limits = CommandLimits(args.max_forward, args.max_backward, args.max_lateral, args.max_yaw_rate)
@@ -361,8 +358,8 @@ def main(argv: list[str] | None = None) -> int:
     # Ctrl-C and `kill` both raise KeyboardInterrupt where the loop is. Left at Python's default, SIGINT would go
     # to asyncio.run's own handler instead, which only cancels the main task, and on Python 3.11 asyncio.wait_for
     # can swallow that cancellation when its awaitable finishes at the same moment, leaving the robot driving on
-    # (the likely cause of tests/test_client_robot.py::test_ctrl_c_stops_the_robot timing out in two full CI runs
-    # of session 11; it never did alone).
+    # (the likely cause of tests/test_client_robot.py::test_ctrl_c_stops_the_robot timing out in full CI runs
+    # while it never did alone).
     previous = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         return run_replay(args) if args.replay is not None else run_robot(args)

@@ -1,5 +1,6 @@
-"""Camera frames for the robot client: Intel RealSense, video files, image folders (the simulator's adapter
-is in `sim_adapter.py`). One or several views; every read returns one uint8 RGB frame per view.
+"""Camera frames for the robot client: Intel RealSense, video files, image folders (sources of other packages,
+such as the simulator's, come in as plugins: plugins.py). One or several views; every read returns one uint8 RGB
+frame per view.
 
 Newest frame only: a live camera read drains the driver's queue and returns the latest frame, so a slow link
 never makes the client send old frames. File sources return their next frame on each read, so a file is

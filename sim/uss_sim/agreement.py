@@ -5,8 +5,8 @@ the same state, and both commands (robot frame; vx, vy m/s, yaw rate rad/s) are 
 limits before they are compared, so a teacher asking for 4 rad/s counts as the 1 rad/s the base can do.
 Per axis: the mean and the mean magnitude of each, the mean absolute difference and their correlation over
 all steps of a run.
-(Session 3 found this way that a trained tiny model never turned: mean |yaw rate| 0.008 rad/s against the
-teacher's 0.71, docs/ARCHITECTURE.md.)
+(This is how a trained tiny model was found never to turn: mean |yaw rate| 0.008 rad/s against the teacher's
+0.71, docs/ARCHITECTURE.md.)
 """
 
 from __future__ import annotations

@@ -1,10 +1,13 @@
-"""`--source sim` / `--controller sim`: the MuJoCo simulator (package `uss_sim`) as camera and robot.
+"""`uss-robot --source sim --controller sim`: the simulator as the robot client's camera and robot.
 
-One `SimRig` holds a `uss_sim.sim_robot.SimRobot`. Its source renders the robot's views; its controller
-stores the latest command, and each read after the first advances the world by one 0.1 s control step
-under that command, as a real robot would keep executing its last velocity. Timestamps are simulated
-seconds, so a slow server does not change what the simulated robot does between two frames; freshness for
-the watchdog is still the wall clock. The episode's prompts (all four types) come from the simulator.
+Registered in `sim/pyproject.toml` under the robot client's entry-point group `uss_client.sources` (see
+`uss_client.plugins`), so the client finds this module without importing the simulator by name.
+
+One `SimRig` holds a `SimRobot`. Its source renders the robot's views; its controller stores the latest
+command, and each read after the first advances the world by one 0.1 s control step under that command, as a
+real robot would keep executing its last velocity. Timestamps are simulated seconds, so a slow server does not
+change what the simulated robot does between two frames; freshness for the watchdog is still the wall clock.
+The episode's prompts (all four types) come from the simulator.
 """
 
 from __future__ import annotations
@@ -12,38 +15,31 @@ from __future__ import annotations
 import time
 
 import numpy as np
-
-from uss_client import protocol as P
 from uss_client.controllers import Controller
 from uss_client.sources import Capture, EndOfStream, FrameSource
 
+from .sim_robot import CONTROL_DT, SimRobot
+from .wire_prompt import protocol_prompt
+
 
 class SimRig:
+    """The `sim` rig: one simulated episode (seed, split) with `views` cameras rendering `image_size` px squares."""
+
     def __init__(self, seed: int = 0, split: str = "stt", views: int = 3, image_size: int = 128) -> None:
-        try:
-            from uss_sim.sim_robot import CONTROL_DT, SimRobot
-        except ImportError:
-            raise RuntimeError(
-                "--source sim needs the simulator package uss_sim (pip install -e ./sim, with MuJoCo)"
-            ) from None
         self.control_dt = CONTROL_DT  # seconds of simulated time per control step
         self.robot = SimRobot(views=views, image_size=image_size)
         self.observation = self.robot.reset(seed=seed, split=split)
         self.command = (0.0, 0.0, 0.0)  # m/s, m/s, rad/s, robot frame
-        self.steps = 0
+
+    def source(self) -> SimSource:
+        return SimSource(self)
+
+    def controller(self) -> SimController:
+        return SimController(self)
 
     def prompt(self, kind: str) -> dict:
         """The episode's first-frame prompt of one type, as a protocol prompt (plain lists for coordinates)."""
-        p = self.observation.prompts
-        if kind == "text":
-            return P.text_prompt(p.text)
-        if kind == "point":
-            return P.point_prompt(*p.point.tolist(), view=p.view)
-        if kind == "box":
-            return P.box_prompt(*p.box.tolist(), view=p.view)
-        if kind == "mask":
-            return P.mask_prompt(p.mask.astype(np.uint8), view=p.view)
-        raise ValueError(f"--sim-prompt must be one of {', '.join(P.PROMPT_TYPES)}, got {kind!r}")
+        return protocol_prompt(self.observation.prompts, kind)
 
     def close(self) -> None:
         self.robot.close()
