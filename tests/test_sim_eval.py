@@ -1,10 +1,12 @@
 """`uss-eval` end to end: baselines without a server, and a short closed loop through a real uss-serve
-process on a free loopback port over the real protocol."""
+process on a free loopback port over the real protocol; and the degraded-teacher diagnostic
+(`uss-sim-diagnose degraded-teacher`), which runs through the same evaluation loop."""
 
 import json
 
 import pytest
 from server_harness import ServerProcess
+from uss_sim.diagnostics.cli import main as diagnose
 from uss_sim.eval_cli import main
 
 
@@ -105,22 +107,47 @@ def test_bad_arguments_are_refused(capsys):
     with pytest.raises(SystemExit):
         main(["--policy", "still", "--video", "out.avi"])
     capsys.readouterr()
+    # The degraded teacher is a diagnostic of its own: uss-eval's teacher is the plain privileged one.
+    moved = (("--teacher-sees", "front"), ("--teacher-unseen", "search"), ("--teacher-aim-scale", "0.5"))
+    for flag, value in (*moved, ("--teacher-aim-noise", "0.2")):
+        with pytest.raises(SystemExit):
+            main(["--policy", "teacher", flag, value])
+        assert f"unrecognized arguments: {flag} {value}" in capsys.readouterr().err
+
+
+def test_the_degraded_teacher_refuses_what_it_cannot_run(capsys):
+    with pytest.raises(SystemExit) as exc:
+        diagnose(["degraded-teacher", "--unseen", "search"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "--unseen needs --sees cameras or front" in err
+    assert "usage: uss-sim-diagnose degraded-teacher" in err
     with pytest.raises(SystemExit):
-        main(["--policy", "still", "--teacher-sees", "front"])
-    assert "are for --policy teacher" in capsys.readouterr().err
+        diagnose(["degraded-teacher", "--aim-scale", "-1"])
+    assert "teacher aim scale: expected a finite number >= 0, got -1.0" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        main(["--policy", "teacher", "--teacher-unseen", "search"])
-    assert "--teacher-unseen needs --teacher-sees cameras or front" in capsys.readouterr().err
+        diagnose(["degraded-teacher", "--episodes", "0"])
+    assert "--episodes must be >= 1, got 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        diagnose([])  # which diagnostic is required
+    assert "degraded-teacher" in capsys.readouterr().err
+
+
+def test_the_degraded_teacher_help_says_what_it_measures(capsys):
+    with pytest.raises(SystemExit) as exc:
+        diagnose(["degraded-teacher", "--help"])
+    out = capsys.readouterr().out
+    assert exc.value.code == 0
+    for words in ("What perception costs", "not a policy to compare models with", "--sees", "--aim-noise"):
+        assert words in out
 
 
 def test_a_degraded_teacher_is_labelled_as_such_in_its_report(tmp_path):
-    rc = main(
+    rc = diagnose(
         [
-            "--policy",
-            "teacher",
-            "--teacher-sees",
+            "degraded-teacher",
+            "--sees",
             "cameras",
-            "--teacher-aim-scale",
+            "--aim-scale",
             "0.33",
             "--split",
             "dt",

@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 from uss_sim import SimRobot, aggregate
 from uss_sim.dataset import load_episode, record_episode, write_episode
+from uss_sim.diagnostics.degraded_teacher import DegradedTeacherPolicy, scale_aim
 from uss_sim.evaluate import run_episode
 from uss_sim.geometry import world_to_robot_xy
-from uss_sim.policies import TeacherPolicy, scale_aim
+from uss_sim.policies import TeacherPolicy
 from uss_sim.teacher import Teacher, face_target
 
 # Development seeds and held-out ones; 1000001 and 1000004 once got the robot pinned to a wall (the path was
@@ -91,22 +92,23 @@ def test_scale_aim_turns_only_the_last_waypoint_and_keeps_its_distance():
     np.testing.assert_allclose(got[1], [2.0 * np.cos(np.pi / 4), 2.0 * np.sin(np.pi / 4)], atol=1e-12)
     np.testing.assert_allclose(scale_aim(wp, 1.0, -np.pi / 2)[1], [2.0, 0.0], atol=1e-12)  # offset: radians added
     with pytest.raises(ValueError, match="aim scale: expected a finite number >= 0"):
-        TeacherPolicy(aim_scale=-1.0)
+        DegradedTeacherPolicy(aim_scale=-1.0)
     with pytest.raises(ValueError, match="aim noise: expected a finite number >= 0"):
-        TeacherPolicy(aim_noise=float("nan"))
+        DegradedTeacherPolicy(aim_noise=float("nan"))
     with pytest.raises(ValueError, match="teacher sees: expected one of everything, cameras, front"):
-        TeacherPolicy(sees="left")
+        DegradedTeacherPolicy(sees="left")
 
 
 def test_a_teacher_limited_to_its_cameras_repeats_its_last_command_while_they_miss_the_target():
     """sees='front' acts only on what the front camera shows (aim scaled), else repeats its last command;
     sees='cameras' acts wherever some camera shows the target. The robot is turned away from the target for
-    1.5 s, as uss-sim-data --turn-away does, so the target passes into a side camera and out of the front one."""
+    1.5 s, so the target passes into a side camera and out of the front one."""
     robot = SimRobot(views=3, image_size=32, max_steps=60, render_frames=False)
-    privileged, cameras = TeacherPolicy(), TeacherPolicy(sees="cameras")
-    front = TeacherPolicy(sees="front", aim_scale=0.5)
-    searching = TeacherPolicy(sees="front", unseen="search")
+    privileged, cameras = TeacherPolicy(), DegradedTeacherPolicy(sees="cameras")
+    front = DegradedTeacherPolicy(sees="front", aim_scale=0.5)
+    searching = DegradedTeacherPolicy(sees="front", unseen="search")
     assert front.name == "teacher (sees front, aim x0.5)" and privileged.name == "teacher"
+    assert DegradedTeacherPolicy().name == "teacher"  # nothing degraded: the plain teacher, named so
     assert searching.name == "teacher (sees front, aim x1, searches when unseen)"
     unseen = side_only = 0
     try:
@@ -142,7 +144,7 @@ def test_aim_noise_is_drawn_from_the_episode_seed():
     """The same episode gets the same noise (a rerun reproduces a report); the noise moves the yaw rate only."""
     robot = SimRobot(views=3, image_size=32, max_steps=20, render_frames=False)
 
-    def yaw_offsets(policy: TeacherPolicy) -> list[float]:
+    def yaw_offsets(policy: DegradedTeacherPolicy) -> list[float]:
         robot.reset(5, "dt")
         policy.start(robot, "box")
         offsets = []
@@ -154,7 +156,7 @@ def test_aim_noise_is_drawn_from_the_episode_seed():
         return offsets
 
     try:
-        noisy = TeacherPolicy(aim_noise=0.3)
+        noisy = DegradedTeacherPolicy(aim_noise=0.3)
         first, again = yaw_offsets(noisy), yaw_offsets(noisy)
     finally:
         robot.close()

@@ -96,6 +96,9 @@ class SessionClient:
     reply_timeout: seconds a request waits for its reply before `step` reports "timeout".
     max_outage: seconds of failed reconnecting before `step` raises OutageTooLong (None: keep trying).
     on_event: called with (kind, message) for "link_down", "reconnected", "resumed", "recreated", "late".
+    reconnect: False for a caller that must not go on without a reply to every step (an evaluation, see
+        blocking.py): `step` then raises LinkLost when the link drops and returns a lost session as "error",
+        instead of resuming or re-creating it.
     """
 
     def __init__(
@@ -108,6 +111,7 @@ class SessionClient:
         backoff: Backoff | None = None,
         max_outage: float | None = None,
         on_event: Callable[[str, str], None] | None = None,
+        reconnect: bool = True,
     ) -> None:
         self.url = stream_url(url)
         self.token = token
@@ -117,6 +121,7 @@ class SessionClient:
         self.backoff = backoff or Backoff()
         self.max_outage = max_outage
         self.on_event = on_event or (lambda kind, message: None)
+        self.reconnect = reconnect
         self.metadata: dict[str, Any] | None = None
         self.opening: Opening | None = None
         self.session_id: str | None = None
@@ -178,11 +183,14 @@ class SessionClient:
         """Send one step and wait for its reply. Never raises for link trouble: it recovers the session and
         says so ("recovered"), so the caller goes on with a fresh frame. An error reply that recovering
         cannot fix (a bad frame, a server failure) comes back as "error". Raises OutageTooLong, and
-        ProtocolError when a session cannot be resumed or re-created."""
+        ProtocolError when a session cannot be resumed or re-created. With `reconnect` off, raises LinkLost
+        instead of recovering, and a lost session is an "error"."""
         if self.opening is None:
             raise RuntimeError("SessionClient.step needs an open session: call open() first")
         if self._ws is None:
             why = self._lost or "not connected"
+            if not self.reconnect:
+                raise LinkLost(why)
             await self._recover(why)
             return StepOutcome("recovered", note=why)
         self.seq += 1
@@ -193,6 +201,8 @@ class SessionClient:
         except asyncio.TimeoutError:
             return StepOutcome("timeout", seq=seq, note=f"no reply within {self.reply_timeout:g} s")
         except LinkLost as exc:
+            if not self.reconnect:
+                raise
             await self._recover(str(exc))
             return StepOutcome("recovered", seq=seq, note=str(exc))
         rtt_ms = (time.perf_counter() - started) * 1000.0
@@ -203,7 +213,7 @@ class SessionClient:
         if kind == P.DROPPED:
             return StepOutcome("dropped", reply, rtt_ms, seq)
         code = reply.get("code") if kind == P.ERROR else None
-        if code in SESSION_LOST or code in OUT_OF_STEP:
+        if self.reconnect and (code in SESSION_LOST or code in OUT_OF_STEP):
             await self._resume_or_recreate(f"{code}: {reply.get('message', '')}")
             return StepOutcome("recovered", reply, rtt_ms, seq, note=str(code))
         if kind == P.ERROR:

@@ -2,6 +2,9 @@
 
 uss-eval --server ws://127.0.0.1:8000 --split dt --prompt box --episodes 20 --seed 0 --video dt_box.mp4
 uss-eval --policy teacher --split stt --prompt text --episodes 50
+
+The episode flags and the run-and-report step are shared with the diagnostics (`uss-sim-diagnose`), which
+evaluate their own policies the same way.
 """
 
 from __future__ import annotations
@@ -15,71 +18,35 @@ from .agreement import CommandAgreement
 from .episodes import MAX_STEPS, SPLITS
 from .evaluate import EvalReport, run_split
 from .metrics import aggregate
-from .policies import POLICIES, TEACHER_SEES, TEACHER_UNSEEN, TeacherPolicy, make_policy
+from .policies import POLICIES, Policy, make_policy
 from .sim_robot import SimRobot
 
 PROMPTS = P.PROMPT_TYPES
+DEFAULT_IMAGE_SIZE = 128  # pixels, when no server says what its model takes
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="uss-eval",
-        description="Run episodes of the simulated tracking benchmark closed-loop and print SR/TR/CR "
-        "(EVT-Bench definitions). With --server the robot streams its cameras to a running uss-serve over the "
-        "real protocol; --policy teacher|csrt|still runs a baseline without a server.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+def add_episode_arguments(p: argparse.ArgumentParser, table_default: str, image_size_default: str) -> None:
+    """The flags of which episodes run, how they are rendered and what is written; `table_default` and
+    `image_size_default` say the defaults of --table and --image-size in their help."""
+    p.add_argument(
+        "--split", choices=SPLITS, default="stt", help="stt: the target alone; dt: distractors; at: the target's twin"
     )
-    p.add_argument("--server", default=None, help="uss-serve WebSocket address, e.g. ws://127.0.0.1:8000")
-    p.add_argument("--policy", choices=POLICIES, default=None, help="default: server when --server is given")
-    p.add_argument("--split", choices=SPLITS, default="stt")
-    p.add_argument("--prompt", choices=PROMPTS, default="box")
-    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--prompt", choices=PROMPTS, default="box", help="type of the first-frame prompt")
+    p.add_argument("--episodes", type=int, default=10, help="episodes to run")
     p.add_argument("--seed", type=int, default=0, help="episode i uses episode seed SEED + i")
     p.add_argument("--views", type=int, choices=(1, 3), default=3, help="3: front, left, right; 1: front")
     p.add_argument(
         "--image-size",
         type=int,
         default=None,
-        help="render size in pixels (default: the server's model input, else 128)",
+        help=f"render size in pixels (default: {image_size_default})",
     )
     p.add_argument("--max-steps", type=int, default=MAX_STEPS, help="episode cap in 0.1 s steps")
     p.add_argument("--video", default=None, help="write the first episode as .mp4 or .gif")
     p.add_argument(
         "--table",
         default=None,
-        help="write the table to PATH.md and PATH.json (default: eval_<policy>_<split>_<prompt>)",
-    )
-    p.add_argument("--token", default=None, help="bearer token of the server, if it needs one")
-    p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for a server reply")
-    p.add_argument(
-        "--teacher-sees",
-        choices=TEACHER_SEES,
-        default="everything",
-        help="with --policy teacher, what it knows of the target: everything (privileged), only what "
-        "some camera shows, or only what the front camera shows (see --teacher-unseen). Measures "
-        "what a model's perception costs",
-    )
-    p.add_argument(
-        "--teacher-aim-scale",
-        type=float,
-        default=1.0,
-        help="with --policy teacher, multiply the bearing of its last waypoint (the yaw rate's source) "
-        "by this (e.g. 0.33: a model that turns a third as much)",
-    )
-    p.add_argument(
-        "--teacher-aim-noise",
-        type=float,
-        default=0.0,
-        help="with --policy teacher, add Gaussian noise of this standard deviation (radians) to that "
-        "bearing, drawn each step",
-    )
-    p.add_argument(
-        "--teacher-unseen",
-        choices=TEACHER_UNSEEN,
-        default="repeat",
-        help="with --teacher-sees cameras|front, what it does while they miss the target: repeat its "
-        "last command, or stop and turn on the spot at the yaw-rate limit the way it last "
-        "turned",
+        help=f"write the table to PATH.md and PATH.json (default: {table_default})",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
@@ -88,66 +55,44 @@ def build_parser() -> argparse.ArgumentParser:
         help="at every step also plan with the teacher and report how the policy's commands differ "
         "(per axis: means, mean absolute difference, correlation)",
     )
-    return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    policy_name = args.policy or ("server" if args.server else None)
-    if policy_name is None:
-        parser.error("give --server ws://HOST:PORT, or --policy teacher|csrt|still")
-    if policy_name == "server" and not args.server:
-        parser.error("--policy server needs --server ws://HOST:PORT")
+def check_episode_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse (parser.error) values of add_episode_arguments' flags that cannot run."""
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
     if args.seed < 0:
         parser.error(f"--seed must be >= 0, got {args.seed}")
     if args.video and not args.video.lower().endswith((".mp4", ".gif")):
         parser.error(f"--video must end in .mp4 or .gif, got {args.video!r}")
-    if policy_name == "csrt" and args.prompt == "text":
-        parser.error("--policy csrt needs a spatial prompt (box, point or mask): CSRT starts from a box")
-    degraded = (
-        args.teacher_sees != "everything"
-        or args.teacher_aim_scale != 1.0
-        or args.teacher_aim_noise != 0.0
-        or args.teacher_unseen != "repeat"
-    )
-    if degraded and policy_name != "teacher":
-        parser.error(
-            "--teacher-sees, --teacher-aim-scale, --teacher-aim-noise and --teacher-unseen are for --policy teacher"
-        )
-    if args.teacher_unseen != "repeat" and args.teacher_sees == "everything":
-        parser.error(
-            "--teacher-unseen needs --teacher-sees cameras or front (a teacher that sees everything never "
-            "loses the target)"
-        )
+
+
+def note_split_prompt(prog: str, args: argparse.Namespace) -> None:
+    """Say so when the split and the prompt type do not test what the split is for."""
     if args.split == "at" and args.prompt != "text":
         print(
-            "uss-eval: note: AT is meant for text prompts (a spatial prompt already grounds the twin)", file=sys.stderr
+            f"{prog}: note: AT is meant for text prompts (a spatial prompt already grounds the twin)", file=sys.stderr
         )
-    try:
-        if policy_name == "server":
-            policy = make_policy(policy_name, url=args.server, timeout=args.timeout, token=args.token)
-        elif policy_name == "teacher":
-            policy = TeacherPolicy(
-                sees=args.teacher_sees,
-                aim_scale=args.teacher_aim_scale,
-                aim_noise=args.teacher_aim_noise,
-                unseen=args.teacher_unseen,
-            )
-        else:
-            policy = make_policy(policy_name)
-    except ValueError as exc:
-        parser.error(str(exc))
-    size = args.image_size
-    if size is None and policy_name == "server":
-        size = _server_input_size(policy)
+
+
+def run_and_report(
+    prog: str,
+    args: argparse.Namespace,
+    policy: Policy,
+    table_default: str,
+    image_size: int | None = None,
+    render_frames: bool = False,
+    server: str | None = None,
+) -> int:
+    """Run the episodes that add_episode_arguments' flags name with `policy`, print and write the report
+    (to --table, else `table_default`). image_size: the render size when --image-size is not given;
+    render_frames: whether the policy looks at the frames (a video always renders them); server: the address
+    named in the error when it cannot be reached. Returns the exit status."""
     robot = SimRobot(
         views=args.views,
-        image_size=size or 128,
+        image_size=args.image_size or image_size or DEFAULT_IMAGE_SIZE,
         max_steps=args.max_steps,
-        render_frames=policy_name in ("server", "csrt") or bool(args.video),
+        render_frames=render_frames or bool(args.video),
     )
     agreement = CommandAgreement() if args.compare_teacher else None
     try:
@@ -163,17 +108,17 @@ def main(argv: list[str] | None = None) -> int:
             agreement=agreement,
         )
     except (OSError, TimeoutError) as exc:
-        print(f"uss-eval: error: cannot reach the server at {args.server}: {exc}", file=sys.stderr)
+        print(f"{prog}: error: cannot reach the server at {server}: {exc}", file=sys.stderr)
         return 2
-    except ValueError as exc:
-        print(f"uss-eval: error: {exc}", file=sys.stderr)
+    except (ValueError, P.ProtocolError) as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     finally:
         robot.close()
     metrics = aggregate(results)
     report = EvalReport(results, metrics, policy.name, args.split, args.prompt, args.views, agreement)
     print(report.table())
-    md, js = report.write(args.table or f"eval_{policy_name}_{args.split}_{args.prompt}")
+    md, js = report.write(args.table or table_default)
     print(
         f"SR {metrics.sr:.1f} (95% {metrics.sr_ci95[0]:.0f}-{metrics.sr_ci95[1]:.0f})  TR {metrics.tr:.1f}  "
         f"CR {metrics.cr:.1f}  ({metrics.episodes} episodes); "
@@ -182,19 +127,51 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _server_input_size(policy) -> int | None:
-    """The model's input size from the server's metadata (one short connection)."""
-    from uss_client import codec
-    from websockets.sync.client import connect
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="uss-eval",
+        description="Run episodes of the simulated tracking benchmark closed-loop and print SR/TR/CR "
+        "(EVT-Bench definitions). With --server the robot streams its cameras to a running uss-serve over the "
+        "real protocol; --policy teacher|csrt|still runs a baseline without a server.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--server", default=None, help="uss-serve WebSocket address, e.g. ws://127.0.0.1:8000")
+    p.add_argument("--policy", choices=POLICIES, default=None, help="default: server when --server is given")
+    p.add_argument("--token", default=None, help="bearer token of the server, if it needs one")
+    p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for a server reply")
+    add_episode_arguments(p, "eval_<policy>_<split>_<prompt>", f"the server's model input, else {DEFAULT_IMAGE_SIZE}")
+    return p
 
-    headers = {"Authorization": f"Bearer {policy.token}"} if policy.token else None
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    policy_name = args.policy or ("server" if args.server else None)
+    if policy_name is None:
+        parser.error("give --server ws://HOST:PORT, or --policy teacher|csrt|still")
+    if policy_name == "server" and not args.server:
+        parser.error("--policy server needs --server ws://HOST:PORT")
+    check_episode_arguments(parser, args)
+    if policy_name == "csrt" and args.prompt == "text":
+        parser.error("--policy csrt needs a spatial prompt (box, point or mask): CSRT starts from a box")
+    note_split_prompt("uss-eval", args)
     try:
-        with connect(policy.url, additional_headers=headers, open_timeout=policy.timeout, max_size=None) as ws:
-            meta = codec.unpackb(ws.recv(timeout=policy.timeout))
-    except OSError:
-        return None  # the run itself reports the connection error
-    size = meta.get("input_size")
-    return int(size[0]) if isinstance(size, list | tuple) and size else None
+        if policy_name == "server":
+            policy = make_policy(policy_name, url=args.server, timeout=args.timeout, token=args.token)
+        else:
+            policy = make_policy(policy_name)
+    except ValueError as exc:
+        parser.error(str(exc))
+    size = policy.input_size() if policy_name == "server" and args.image_size is None else None
+    return run_and_report(
+        "uss-eval",
+        args,
+        policy,
+        f"eval_{policy_name}_{args.split}_{args.prompt}",
+        image_size=size,
+        render_frames=policy_name in ("server", "csrt"),
+        server=args.server,
+    )
 
 
 if __name__ == "__main__":

@@ -48,86 +48,25 @@ class Policy(Protocol):
     def close(self) -> None: ...
 
 
-# What the teacher may know of the target: everything (privileged, the default), only what some camera of the
-# rig shows, or only what the front camera shows.
-TEACHER_SEES = ("everything", "cameras", "front")
-# What a teacher that cannot see the target does: repeat its last command (as the server's fallback follows the
-# previous plan), or stop and turn on the spot, at the yaw-rate limit, the way its last command turned.
-TEACHER_UNSEEN = ("repeat", "search")
-
-
-def scale_aim(waypoints: np.ndarray, scale: float, offset: float = 0.0) -> np.ndarray:
-    """`waypoints` [m, 2] with the last one's bearing multiplied by `scale` and `offset` radians added, at its own
-    distance (robot frame)."""
-    out = np.array(waypoints, dtype=np.float64)
-    bearing = math.atan2(float(out[-1, 1]), float(out[-1, 0])) * scale + offset
-    reach = float(np.linalg.norm(out[-1]))
-    out[-1] = (reach * math.cos(bearing), reach * math.sin(bearing))
-    return out
-
-
 class TeacherPolicy:
-    """The paper's teacher tracker executed through the same waypoint-to-velocity rule as the server.
-
-    Degradations turn it into a measure of what a model's perception costs (docs/ARCHITECTURE.md, "What
-    perception costs"): `sees` limits what it knows of the target to what the cameras show (when they do not
-    show it, `unseen` says what it does: repeat its last command, as the server's fallback follows the previous
-    plan, or turn on the spot the way that command turned, at the yaw-rate limit); `aim_scale`
-    shrinks the bearing of its last waypoint, the one the yaw rate comes from, and `aim_noise` adds Gaussian
-    noise of that standard deviation (radians) to it, drawn anew each step from the episode's seed.
-    """
+    """The paper's teacher tracker executed through the same waypoint-to-velocity rule as the server: the
+    privileged upper bound (it knows where every person is, seen or not). The same teacher with a model's
+    perception deficits imposed is a diagnostic, not a baseline: `uss_sim.diagnostics.degraded_teacher`."""
 
     name = "teacher"
 
-    def __init__(
-        self,
-        teacher: Teacher | None = None,
-        sees: str = "everything",
-        aim_scale: float = 1.0,
-        aim_noise: float = 0.0,
-        unseen: str = "repeat",
-    ):
-        if sees not in TEACHER_SEES:
-            raise ValueError(f"teacher sees: expected one of {', '.join(TEACHER_SEES)}, got {sees!r}")
-        if unseen not in TEACHER_UNSEEN:
-            raise ValueError(f"teacher unseen: expected one of {', '.join(TEACHER_UNSEEN)}, got {unseen!r}")
-        for what, value in (("aim scale", aim_scale), ("aim noise", aim_noise)):
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"teacher {what}: expected a finite number >= 0, got {value!r}")
+    def __init__(self, teacher: Teacher | None = None):
         self.teacher = teacher or Teacher()
-        self.sees, self.aim_scale, self.aim_noise, self.unseen = sees, aim_scale, aim_noise, unseen
-        self.last: tuple[float, float, float] = (0.0, 0.0, 0.0)
-        self.rng = np.random.default_rng(0)
-        if sees != "everything" or aim_scale != 1.0 or aim_noise != 0.0:
-            noise = f" + {aim_noise:g} rad noise" if aim_noise else ""
-            lost = "" if sees == "everything" or unseen == "repeat" else ", searches when unseen"
-            self.name = f"teacher (sees {sees}, aim x{aim_scale:g}{noise}{lost})"
 
     def start(self, robot: SimRobot, prompt: str) -> None:
-        self.last = (0.0, 0.0, 0.0)
-        self.rng = np.random.default_rng([robot.spec.seed, 0x7EAC])  # the same noise for the same episode
+        pass
 
     def act(self, robot: SimRobot) -> Action:
         plan = self.teacher.plan(robot.world)
-        presence = plan.visibility.astype(np.float32)
-        if not self._sees_target(plan.visibility):
-            if self.unseen == "search":
-                yaw = math.copysign(self.teacher.limits.max_yaw_rate, self.last[2])
-                return Action(0.0, 0.0, yaw, presence=presence)
-            return Action(*self.last, presence=presence)
-        waypoints = plan.waypoints
-        if self.aim_scale != 1.0 or self.aim_noise > 0:
-            offset = float(self.rng.normal(0.0, self.aim_noise)) if self.aim_noise > 0 else 0.0
-            waypoints = scale_aim(waypoints, self.aim_scale, offset)
-        self.last = tuple(map(float, plan_to_velocity(waypoints, self.teacher.waypoint_dt, self.teacher.limits)))
-        return Action(*self.last, np.asarray(waypoints, np.float32), presence)
-
-    def _sees_target(self, visibility: np.ndarray) -> bool:
-        if self.sees == "cameras":
-            return bool(visibility.any())
-        if self.sees == "front":
-            return bool(visibility[0])
-        return True
+        command = plan_to_velocity(plan.waypoints, self.teacher.waypoint_dt, self.teacher.limits)
+        return Action(
+            *(float(v) for v in command), np.asarray(plan.waypoints, np.float32), plan.visibility.astype(np.float32)
+        )
 
     def close(self) -> None:
         pass
