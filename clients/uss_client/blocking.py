@@ -55,11 +55,12 @@ class BlockingSession:
         connect_timeout: float | None = None,
     ) -> None:
         self.reply_timeout = reply_timeout
+        self.connect_timeout = reply_timeout if connect_timeout is None else connect_timeout
         self._client = SessionClient(
             url,
             token,
             reply_timeout=reply_timeout,
-            connect_timeout=reply_timeout if connect_timeout is None else connect_timeout,
+            connect_timeout=self.connect_timeout,
             ping_interval=PING_INTERVAL_S,
             reconnect=False,
         )
@@ -77,7 +78,7 @@ class BlockingSession:
 
     def connect(self) -> dict[str, Any]:
         """Open the WebSocket; returns the server's metadata (the first message)."""
-        return self._run(self._client.connect(), "the server's metadata")
+        return self._run(self._client.connect(), "metadata", self.connect_timeout)
 
     def start(
         self,
@@ -91,11 +92,11 @@ class BlockingSession:
         result of these first frames. timestamp: seconds on the caller's clock; intrinsics f32 [v, 4] in frame
         pixels, poses f32 [v, 7] camera-in-robot."""
         opening = Opening(prompt, list(frames), timestamp, intrinsics, poses)
-        return self._run(self._client.open(opening), "the session reply")
+        return self._run(self._client.open(opening), "session reply", self.reply_timeout)
 
     def step(self, frames: list[np.ndarray | bytes], timestamp: float) -> dict[str, Any]:
         """Send the next frames (one per view) and return their result message."""
-        outcome = self._run(self._client.step(list(frames), timestamp), "a step's result")
+        outcome = self._run(self._client.step(list(frames), timestamp), "result", self.reply_timeout)
         if outcome.kind == "result":
             return outcome.reply
         if outcome.kind == "timeout":
@@ -113,7 +114,7 @@ class BlockingSession:
         if self._loop is None:
             return
         try:
-            self._run(self._client.close(), "the close reply")
+            self._run(self._client.close(), "close reply", self.reply_timeout)
         finally:
             self._loop.call_soon_threadsafe(self._loop.stop)
             self._thread.join()
@@ -126,8 +127,9 @@ class BlockingSession:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _run(self, coroutine: Coroutine[Any, Any, Any], waiting_for: str) -> Any:
-        """Run `coroutine` on the session's loop and wait for it. Its own timeouts bound the wait."""
+    def _run(self, coroutine: Coroutine[Any, Any, Any], waiting_for: str, timeout: float) -> Any:
+        """Run `coroutine` on the session's loop and wait for it; its own timeouts (`timeout` seconds) bound the
+        wait, and `waiting_for` names what did not come in time."""
         if self._loop is None:
             self._loop = asyncio.new_event_loop()
             self._thread = threading.Thread(target=self._loop.run_forever, name="uss-blocking-session", daemon=True)
@@ -135,7 +137,7 @@ class BlockingSession:
         try:
             return asyncio.run_coroutine_threadsafe(coroutine, self._loop).result()
         except asyncio.TimeoutError:  # the builtin TimeoutError from Python 3.11 on; asyncio's own before
-            raise TimeoutError(f"no {waiting_for} from {self.url} within the timeout") from None
+            raise TimeoutError(f"no {waiting_for} from {self.url} within {timeout:g} s") from None
 
 
 def server_metadata(url: str, token: str | None = None, timeout: float = 60.0) -> dict[str, Any]:
