@@ -1,4 +1,4 @@
-# Sourced by the scripts that drive a served model (train_default.sh's DAgger round, evaluate_model.sh).
+# Sourced by scripts/evaluate_model.sh: start a served model and wait until it is ready.
 #
 # serve_model MODEL.onnx PORT LOG [ARG...]: start uss-serve on 127.0.0.1:PORT in the background (its pid in
 # SERVER_PID, its output in LOG; ARGs go to uss-serve) and wait until it is ready; return 1 with a message if it exits first or is not ready

@@ -17,7 +17,8 @@ import pytest
 import torch
 from torchvision.ops import roi_align
 from uss_export.exporter import GRAPHS, build_model, export_model, main, read_metadata
-from uss_export.model import PromptGraph, StepGraph, TextGraph
+from uss_export.model import USS, PromptGraph, StepGraph, TextGraph
+from uss_export.recipe import Objective
 
 from uss_serve import model_config as mc
 from uss_serve.tokenizer import ClipTokenizer
@@ -29,7 +30,9 @@ ROLLOUT_STEPS = 20
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory: pytest.TempPathFactory) -> tuple[torch.nn.Module, dict[str, Path]]:
-    model, provenance = build_model("tiny", seed=0)
+    _, provenance = build_model("tiny", seed=0)
+    torch.manual_seed(0)  # as trained: every training-only part present, which the export must leave out
+    model = USS(mc.get_config("tiny"), Objective(lambda_token=1.0, lambda_pos=1.0)).eval()
     # Fresh init has many identical tensors (zero biases, unit norms) which the exporter stores once; jitter
     # every weight so each parameter is distinct and the weight-count check below is exact.
     gen = torch.Generator().manual_seed(1)
@@ -225,11 +228,12 @@ def test_world_model_and_ema_are_not_exported(exported) -> None:
     model, paths = exported
     inference = dict(model.inference_named_parameters())
     training_only = {n for n, _ in model.named_parameters()} - set(inference)
-    assert training_only, "the model should have training-only (world model / EMA) parameters"
-    assert all(("world_model" in n or "ema" in n) for n in training_only)
+    assert training_only, "the model should have training-only (world model, EMA, target heads) parameters"
+    heads = ("world_model", "ema", "target_token_head", "target_position_head")
+    assert all(any(h in n for h in heads) for n in training_only)
     exported_sizes = _initializer_elements(paths)
     names = {n.removeprefix("model.") for n in exported_sizes}
-    assert not {n for n in names if "world_model" in n or "ema" in n}
+    assert not {n for n in names if any(h in n for h in heads)}
     params_in_files = {n: s for n, s in exported_sizes.items() if n.removeprefix("model.") in inference}
     assert sum(params_in_files.values()) == sum(p.numel() for p in inference.values())
     # nothing else heavy rides along: every other initializer is a small constant

@@ -10,13 +10,15 @@ import uss_sim  # noqa: F401  (before anything imports mujoco: it selects the of
 from uss_export import data as D
 from uss_export.feature_cache import EncoderFeatureCache, encoder_fingerprint
 from uss_export.model import USS
-from uss_export.training import apply_freezing, window_loss
+from uss_export.optimisation import apply_freezing
+from uss_export.recipe import Objective
+from uss_export.window_objective import window_loss
 from uss_sim.dataset_cli import main as sim_data_main
 
 from uss_serve import model_config as mc
 
 CFG = mc.get_config("tiny").replace(
-    vision=mc.VisionConfig(image_size=64, patch_size=16, width=64, layers=2, heads=2, trainable_blocks=0),
+    vision=mc.VisionConfig(image_size=64, patch_size=16, width=64, layers=2, heads=2),
     text=mc.TextConfig(width=32, layers=1, heads=2, output_dim=32),
     dim=64,
     prompt_dim=64,
@@ -30,11 +32,9 @@ CFG = mc.get_config("tiny").replace(
     depth_bins=8,
     mask_channels=4,
     point_box_px=20.0,
-    lambda_token=1.0,
-    lambda_attn=0.5,
-    lambda_pos=1.0,
     petr_on_tokens=True,
 )
+OBJECTIVE = Objective(lambda_token=1.0, lambda_attn=0.5, lambda_pos=1.0)  # every term the default trains with
 
 
 @pytest.fixture(scope="module")
@@ -67,10 +67,10 @@ def store(sim_data, tmp_path_factory):
     return D.EpisodeStore([sim_data], tmp_path_factory.mktemp("cache"))
 
 
-def build(cfg: mc.USSConfig = CFG) -> USS:
+def build(cfg: mc.USSConfig = CFG, trainable_blocks: int = 0) -> USS:
     torch.manual_seed(0)
-    model = USS(cfg)
-    apply_freezing(model)
+    model = USS(cfg, OBJECTIVE)
+    apply_freezing(model, trainable_blocks)
     return model
 
 
@@ -128,7 +128,7 @@ def test_another_encoder_never_reads_these_features(store):
 
 
 def test_a_training_encoder_is_refused(store):
-    model = build(CFG.replace(vision=mc.VisionConfig(**{**CFG.vision.__dict__, "trainable_blocks": 1})))
+    model = build(trainable_blocks=1)
     with pytest.raises(ValueError, match="the image encoder trains"):
         EncoderFeatureCache(model, store)
     frozen = build()

@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 from uss_export.model import USS, PromptGraph, StepGraph, TextGraph
 from uss_export.prompts import adaptive_pool_matrix, pad_prompt, point_pseudo_box, roi_align_tokens
+from uss_export.recipe import Objective
 
 from uss_serve import model_config as mc
 
@@ -27,9 +28,13 @@ GRAPHS = {
 ONNX_REL_TOL = 1e-4  # max |ort - eager| <= 1e-4 * max |eager|, per output
 
 
-def build(cfg: mc.USSConfig = CFG, seed: int = 0) -> USS:
+PAPER = Objective()
+
+
+def build(cfg: mc.USSConfig = CFG, seed: int = 0, objective: Objective = PAPER, init: str = "trunc_normal") -> USS:
+    """A seeded model with the paper's objective: its world model and EMA pathway included (training-only)."""
     torch.manual_seed(seed)
-    return USS(cfg).eval()
+    return USS(cfg, objective, init).eval()
 
 
 @pytest.fixture(scope="module")
@@ -165,16 +170,16 @@ def test_poses_have_no_effect_without_geometry(model: USS) -> None:
 def test_code_on_tokens_reaches_the_values_and_stays_off_without_geometry() -> None:
     """petr_on_tokens adds the code to the decoder's values too (same weights, other output); with geometry
     off the code is zero, so both placements give the same plan."""
-    keys_only, on_tokens = build(CFG), build(CFG.replace(petr_on_tokens=True))
+    keys_only, on_tokens = build(CFG.replace(petr_on_tokens=False)), build(CFG.replace(petr_on_tokens=True))
     on_tokens.load_state_dict(keys_only.state_dict())
     inputs = tensors(mc.example_step_inputs(CFG))
     assert_differs(step(on_tokens, inputs).state, step(keys_only, inputs).state)
     off = dict(inputs, geometry_valid=torch.zeros(1, dtype=torch.bool))
     assert_same(step(on_tokens, off).waypoints, step(keys_only, off).waypoints)
     for planner_init in ("trunc_normal", "xavier"):
-        build(CFG.replace(planner_init=planner_init))
+        build(CFG, init=planner_init)
     with pytest.raises(ValueError, match="planner_init"):
-        build(CFG.replace(planner_init="orthogonal"))
+        build(CFG, init="orthogonal")
 
 
 def test_presence_logits_are_per_view(model: USS) -> None:
@@ -315,7 +320,7 @@ def test_inference_parameters_leave_out_the_world_model_and_ema(model: USS) -> N
     ema = {n.removeprefix("ema_pathway.") for n in rest if n.startswith("ema_pathway.")}
     assert ema == {n for n, _ in model.representation.named_parameters()}
     assert not any(p.requires_grad for p in model.ema_pathway.parameters())
-    plain = build(CFG.replace(use_world_model=False))
+    plain = build(CFG, objective=Objective(lambda_wm=0.0))
     assert plain.world_model is None and plain.ema_pathway is None
     assert plain.count_inference_parameters() == sum(p.numel() for p in plain.parameters())
     assert plain.count_inference_parameters() == model.count_inference_parameters()

@@ -12,7 +12,7 @@ import torch
 import uss_sim  # noqa: F401  (before anything imports mujoco: it selects the offscreen backend)
 from uss_export import data as D
 from uss_export.dagger import collect
-from uss_export.training import TorchMemoryBank
+from uss_export.torch_memory_bank import TorchMemoryBank
 from uss_sim.dataset_cli import main as sim_data_main
 
 from uss_serve import model_config as mc
