@@ -84,7 +84,7 @@ class Engine:
         self._prompt = self._load_beside(path, graphs, "prompt", opts, providers)
         self.providers = self._step.get_providers()
 
-        self._check_contract(self._step, mc.STEP_INPUTS, mc.STEP_OUTPUTS, "step")
+        self._check_contract(self._step, mc.STEP_INPUTS, mc.STEP_OUTPUTS, "step", optional=tuple(mc.STEP_OUTPUTS_SINCE))
         self._check_contract(self._text, mc.TEXT_INPUTS, mc.TEXT_OUTPUTS, "text")
         self._check_contract(self._prompt, mc.PROMPT_INPUTS, mc.PROMPT_OUTPUTS, "prompt")
         self.preprocess = self._read_preprocess()
@@ -123,10 +123,14 @@ class Engine:
             raise ModelError(f"--model: ONNX Runtime cannot load the {role} graph {name!r}: {exc}") from None
 
     @staticmethod
-    def _check_contract(session: ort.InferenceSession, inputs: tuple, outputs: tuple, role: str) -> None:
+    def _check_contract(
+        session: ort.InferenceSession, inputs: tuple, outputs: tuple, role: str, optional: tuple = ()
+    ) -> None:
+        """The graph's inputs and outputs are the contract's; `optional` outputs may be absent (older exports)."""
         got_in = tuple(i.name for i in session.get_inputs())
         got_out = tuple(o.name for o in session.get_outputs())
-        if set(got_in) != set(inputs) or set(got_out) != set(outputs):
+        required = set(outputs) - set(optional)
+        if set(got_in) != set(inputs) or not required <= set(got_out) <= set(outputs):
             raise ModelError(
                 f"--model: the {role} graph has inputs {got_in} and outputs {got_out}; "
                 f"the graph contract (uss_serve/model_config.py) expects {inputs} and {outputs}"
@@ -185,6 +189,11 @@ class Engine:
         return time.perf_counter() - start
 
     # --- description -----------------------------------------------------------------------------------
+    @property
+    def step_outputs(self) -> tuple[str, ...]:
+        """The step graph's outputs: model_config.STEP_OUTPUTS, less those an older export predates."""
+        return tuple(o.name for o in self._step.get_outputs())
+
     @property
     def provenance(self) -> dict[str, Any]:
         return self.metadata["provenance"]

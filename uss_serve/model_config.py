@@ -43,7 +43,10 @@ STEP_OUTPUTS = (
     "waypoints",  # f32 [b, m, 2], robot frame, metres
     "presence_logits",  # f32 [b, v], one target-presence logit per view
     "frame_tokens",  # f32 [b, v, p, c], this frame's projected tokens, to push into the memory bank
+    "target_logits",  # f32 [b, v, p], per token: is this the prompted target (rows then columns of the grid)
 )
+# Outputs a model exported before they existed may lack; the server serves it without them.
+STEP_OUTPUTS_SINCE = {"target_logits": "exports with the target head"}
 TEXT_INPUTS = (
     "token_ids",  # i64 [b, context_length], CLIP BPE ids, zero padded
     "noun_index",  # i64 [b, max_text_nouns], positions of the kept noun tokens in token_ids (0 = padding)
@@ -69,10 +72,16 @@ NUM_WAYPOINTS = 10  # M future waypoints of a plan (paper)
 WAYPOINT_DT = 0.5  # seconds between consecutive waypoints, and the velocity rule's horizon (reading)
 
 
+VISION_KINDS = ("pe-vit", "mobilenet-v2")
+
+
 @dataclass(frozen=True)
 class VisionConfig:
-    """PE-Spatial-style ViT (REFERENCE.md section 2)."""
+    """The image encoder: a PE-Spatial-style ViT (REFERENCE.md section 2), or an ImageNet MobileNetV2 trunk cut
+    at stride 16 (`uss_export.mobilenet`; patch_size is then its stride, width its 96 channels, layers its 14
+    blocks, and heads, mlp_ratio, ln_eps and rope_theta are unused)."""
 
+    kind: str = "pe-vit"  # one of VISION_KINDS
     image_size: int = 512  # square model input, pixels
     patch_size: int = 16  # conv patchifier stride and kernel (no bias)
     width: int = 768  # token width of the encoder
@@ -147,6 +156,10 @@ class USSConfig:
     # REFERENCE.md section 4); True = added to the fused tokens themselves, keys and values (the paper's
     # wording, "add a 3D positional encoding to the fused visual tokens"), so an attended token brings its ray.
     petr_on_tokens: bool = False
+    # Where a view's presence logit comes from: False = the view decoder's presence query (the paper's); True =
+    # the most target-like token of the view (the target head's largest logit, scaled and shifted), so the
+    # presence of every view is read off the same per-token evidence (docs/ARCHITECTURE.md, "Presence").
+    presence_from_tokens: bool = False
     petr_range: tuple[float, float, float, float, float, float] = (-10.0, -10.0, -2.0, 10.0, 10.0, 3.0)
     image_mean: tuple[float, float, float] = (0.5, 0.5, 0.5)
     image_std: tuple[float, float, float] = (0.5, 0.5, 0.5)
@@ -229,7 +242,17 @@ _TINY = USSConfig(
     petr_on_tokens=True,
 )
 
-CONFIGS: dict[str, USSConfig] = {c.name: c for c in (_PAPER, _TINY)}
+# The tiny planner on an ImageNet MobileNetV2 trunk (frozen, stride 16, 96 channels), presence from its tokens.
+_TINY_MNV2 = dataclasses.replace(
+    _TINY,
+    name="tiny-mnv2",
+    vision=VisionConfig(kind="mobilenet-v2", image_size=128, patch_size=16, width=96, layers=14, heads=1),
+    image_mean=(0.485, 0.456, 0.406),  # ImageNet's, as the trunk was trained
+    image_std=(0.229, 0.224, 0.225),
+    presence_from_tokens=True,
+)
+
+CONFIGS: dict[str, USSConfig] = {c.name: c for c in (_PAPER, _TINY, _TINY_MNV2)}
 
 
 def get_config(name: str) -> USSConfig:

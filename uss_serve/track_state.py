@@ -210,7 +210,7 @@ class TrackState:
         timing = {"queue_ms": _ms(started - request.received)}
         sizes = self.decode_and_preprocess(request.frames, timing)
         t0 = time.perf_counter()
-        frame_tokens = None if spec.kind == "text" else self._unprompted_frame_tokens()
+        frame_tokens = None if spec.kind == "text" else self.unprompted_frame_tokens()
         prompt = encode(self.engine, spec, sizes[spec.view], frame_tokens)
         prompt_s = time.perf_counter() - t0
 
@@ -225,8 +225,9 @@ class TrackState:
         reply[P.R_TIMING]["prompt_ms"] = _ms(prompt_s)
         return reply
 
-    def _unprompted_frame_tokens(self) -> np.ndarray:
-        """This frame's projected tokens f32 [v, p, c], which spatial prompts (point, box, mask) pool from.
+    def unprompted_frame_tokens(self) -> np.ndarray:
+        """The projected tokens f32 [v, p, c] of the frames last preprocessed, which spatial prompts (point, box,
+        mask) pool from.
 
         They depend on neither the prompt nor the memory: one run with no prompt and every memory slot masked
         gives them.

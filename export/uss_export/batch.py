@@ -20,7 +20,7 @@ class WindowBatch:
     """T consecutive frames per sample and the prompt given on the first of them."""
 
     images: torch.Tensor | None  # [b, t, v, 3, h, w], normalised like the server's preprocessing; or None with
-    # features: what the model's frozen image encoder makes of those images, [b, t, v, 1 + p, W]
+    # features: what the model's frozen image encoder makes of those images, [b, t, v, p, W]
     # (EncoderFeatureCache), so a step skips the encoder pass; only for a model whose encoder does not train.
     waypoints: torch.Tensor  # [b, t, m, 2] ground truth, metres, robot frame at each frame (+x fwd, +y left)
     visibility: torch.Tensor  # [b, t, v] target visible per view (bool or {0, 1})
@@ -58,7 +58,7 @@ class WindowBatch:
         name, pixels, per_frame = (
             ("images", self.images, (3, hw, hw))
             if self.images is not None
-            else ("features", self.features, (1 + cfg.num_tokens, cfg.vision.width))
+            else ("features", self.features, (cfg.num_tokens, cfg.vision.width))
         )
         if pixels.dim() != 3 + len(per_frame):
             raise ValueError(f"{name}: expected [b, t, v, {', '.join(map(str, per_frame))}], got {list(pixels.shape)}")

@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.policy == "server"
         else (make_policy(args.policy))
     )
-    robot = SimRobot(views=3, image_size=args.image_size, max_steps=args.max_steps)
+    robot = SimRobot(views=3, image_size=args.image_size, max_steps=args.max_steps, segment_views=True)
     try:
         index = collect(
             robot,

@@ -29,11 +29,13 @@ from uss_serve.model_config import PROMPT_TYPES, USSConfig
 from uss_serve.tokenizer import ClipTokenizer
 
 from .batch import WindowBatch
-from .petr import quaternion_to_rotation
 
-FORMAT_VERSION = 1  # uss_sim.dataset.FORMAT_VERSION; read here without importing the simulator (MuJoCo)
+FORMAT_VERSION = 2  # uss_sim.dataset.FORMAT_VERSION; read here without importing the simulator (MuJoCo)
+# The per-pixel arrays, decompressed once into the cache and memory-mapped (name suffix of each cache file).
+_MAPPED = {"frames": "", "people": ".people"}
 _EPISODE_KEYS = (
     "frames",
+    "people",
     "waypoints",
     "visibility",
     "intrinsics",
@@ -47,10 +49,6 @@ _EPISODE_KEYS = (
     "target_pose",
     "meta",
 )
-# The target's coarse upright cuboid for the token labels: half extents (m) around its base, as the simulator's
-# box prompt (uss_sim.world.cuboid, arms and legs included), and its top when the meta lacks a height.
-_TARGET_HALF_EXTENT = 0.3
-_DEFAULT_HEIGHT = 1.75
 
 
 @dataclass(frozen=True)
@@ -120,23 +118,28 @@ class EpisodeStore:
             self.records.extend(read_index(root, splits))
         self.cache_dir = Path(cache_dir)
         self._small: dict[int, dict] = {}
-        self._frames: dict[int, np.ndarray] = {}
+        self._mapped: dict[int, dict[str, np.ndarray]] = {}
 
     def __len__(self) -> int:
         return len(self.records)
 
     def episode(self, i: int) -> dict:
-        """Arrays of episode i; "frames" is a read-only memmap [t, v, h, w, 3] uint8."""
+        """Arrays of episode i; "frames" [t, v, h, w, 3] and "people" [t, v, h, w] are read-only uint8 memmaps."""
         if i not in self._small:
             record = self.records[i]
             with np.load(record.path, allow_pickle=False) as data:
                 missing = [k for k in _EPISODE_KEYS if k not in data.files]
                 if missing:
-                    raise ValueError(f"{record.path}: missing {missing} (not a uss-sim-data episode)")
-                small = {k: data[k] for k in _EPISODE_KEYS if k != "frames"}
-                cache = self.cache_dir / f"{self.stamp(i)}.npy"
-                if not cache.is_file():
-                    save_cache_array(cache, data["frames"])
+                    version = json.loads(str(data["meta"])).get("format_version") if "meta" in data.files else None
+                    raise ValueError(
+                        f"{record.path}: missing {missing} (format_version {version!r}; this trainer reads "
+                        f"{FORMAT_VERSION}: record the data again with uss-sim-data)"
+                    )
+                small = {k: data[k] for k in _EPISODE_KEYS if k not in _MAPPED}
+                caches = {k: self.cache_dir / f"{self.stamp(i)}{_MAPPED[k]}.npy" for k in _MAPPED}
+                for key, cache in caches.items():
+                    if not cache.is_file():
+                        save_cache_array(cache, data[key])
             small["meta"] = json.loads(str(small["meta"]))
             small["prompt_text"] = str(small["prompt_text"])
             if small["meta"].get("format_version") != FORMAT_VERSION:
@@ -144,8 +147,8 @@ class EpisodeStore:
                     f"{record.path}: format_version {small['meta'].get('format_version')!r}, expected {FORMAT_VERSION}"
                 )
             self._small[i] = small
-            self._frames[i] = np.load(cache, mmap_mode="r")
-        return {**self._small[i], "frames": self._frames[i]}
+            self._mapped[i] = {k: np.load(cache, mmap_mode="r") for k, cache in caches.items()}
+        return {**self._small[i], **self._mapped[i]}
 
     def stamp(self, i: int) -> str:
         """Name of episode i's derived files in the cache: folder, split, seed and mtime, so a rewritten or
@@ -281,7 +284,7 @@ class WindowSampler:
                 f"{path}: frames are {fw}x{fh}, the model input is {hw}x{hw} (render the data with "
                 f"uss-sim-data --image-size {hw})"
             )
-        if self.features is not None:  # the frozen encoder's output for these frames, [t, v, 1 + p, W]
+        if self.features is not None:  # the frozen encoder's output for these frames, [t, v, p, W]
             pixels = {"features": self.features.frames(episode, frames_idx)}
         else:
             pixels = {"images": normalised_images(np.asarray(ep["frames"][frames_idx]), cfg)}  # [t, v, 3, h, w]
@@ -336,43 +339,22 @@ def world_to_robot_xy(robot: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def target_token_labels(ep: dict, frames_idx: list[int], cfg: USSConfig) -> np.ndarray:
-    """Per frame and view, the share of each token's patch covered by the target's projected box: f32 [t, v, p].
+    """Per frame and view, the share of each token's patch that shows the target: f32 [t, v, p].
 
-    The box is the pixel extent of the target's upright cuboid (base at target_pose, top at its height)
-    projected through the episode's rig; views where the target is not visible (out of the frustum or
-    occluded, the visibility label) get all zeros. Training-only labels for the auxiliary token loss
-    (docs/ARCHITECTURE.md, "Training at small scale"); computed from the stored poses, so format 1 data serves.
+    From the episode's person segmentation (`people`, 1 = the target's pixels), so occlusion and the target's
+    silhouette are exact and a distractor's tokens are 0. Training-only labels for the token and attention
+    losses (docs/ARCHITECTURE.md, "Training"). Rows then columns of the token grid, as the encoder emits them.
     """
-    height = float(ep["meta"].get("people", [{}])[0].get("height", _DEFAULT_HEIGHT))
-    r = _TARGET_HALF_EXTENT
-    corners = np.array([[sx * r, sy * r, z] for sx in (-1, 1) for sy in (-1, 1) for z in (0.0, height)])  # [8, 3]
-    robot = ep["robot_pose"][frames_idx].astype(np.float64)  # [t, 3] world (x, y, yaw)
-    target = ep["target_pose"][frames_idx].astype(np.float64)  # [t, 3]
-    xy = world_to_robot_xy(robot, target[:, None, :2] + corners[None, :, :2])  # [t, 8, 2] corners, robot frame
-    p_robot = np.concatenate([xy, np.broadcast_to(corners[None, :, 2:], xy.shape[:2] + (1,))], axis=-1)  # [t, 8, 3]
-    poses = ep["poses"].astype(np.float64)  # [v, 7] camera-in-robot
-    rotation = quaternion_to_rotation(torch.from_numpy(poses[:, 3:])).numpy()  # [v, 3, 3] camera -> robot
-    p_cam = np.einsum("tvkj,vji->tvki", p_robot[:, None] - poses[None, :, None, :3], rotation)  # R^T (p - t)
-    fx, fy, cx, cy = (ep["intrinsics"].astype(np.float64)[None, :, None, i] for i in range(4))  # [1, v, 1]
-    z = p_cam[..., 2]
-    front = z > 0.05
-    safe = np.where(front, z, 1.0)
-    u = fx * p_cam[..., 0] / safe + cx  # [t, v, 8]
-    w = fy * p_cam[..., 1] / safe + cy
-    # Extent of the corners in front of the camera; none in front -> an empty box (lo > hi covers nothing).
-    x1, x2 = np.where(front, u, np.inf).min(-1), np.where(front, u, -np.inf).max(-1)  # [t, v]
-    y1, y2 = np.where(front, w, np.inf).min(-1), np.where(front, w, -np.inf).max(-1)
-    size, grid = cfg.image_size, cfg.grid
-    x1, x2, y1, y2 = (np.clip(a, 0, size) for a in (x1, x2, y1, y2))
-    edges = np.arange(grid + 1) * (size / grid)
+    return token_cover(np.asarray(ep["people"][frames_idx]) == 1, cfg.grid)
 
-    def cover(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:  # [t, v] -> [t, v, grid] share of each cell row/col
-        overlap = np.minimum(hi[..., None], edges[1:]) - np.maximum(lo[..., None], edges[:-1])
-        return np.clip(overlap / (size / grid), 0.0, 1.0)
 
-    labels = cover(y1, y2)[..., :, None] * cover(x1, x2)[..., None, :]  # [t, v, grid, grid], rows then columns
-    visible = ep["visibility"][frames_idx].astype(bool)  # [t, v]
-    return (labels.reshape(*labels.shape[:2], grid * grid) * visible[..., None]).astype(np.float32)
+def token_cover(mask: np.ndarray, grid: int) -> np.ndarray:
+    """bool [..., h, w] -> f32 [..., grid * grid]: the share of each token's patch that the mask covers."""
+    *lead, h, w = mask.shape
+    if h % grid or w % grid:
+        raise ValueError(f"mask: {w}x{h} pixels do not tile a {grid}x{grid} token grid")
+    cells = mask.reshape(*lead, grid, h // grid, grid, w // grid).mean(axis=(-3, -1), dtype=np.float32)
+    return cells.reshape(*lead, grid * grid)
 
 
 def model_mask(mask: np.ndarray, size: int) -> np.ndarray:

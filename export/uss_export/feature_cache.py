@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +42,7 @@ def encoder_fingerprint(model: USS) -> str:
 
 
 class EncoderFeatureCache:
-    """`frames(episode, idx)` -> the frozen encoder's output for those frames, f32 [t, v, 1 + p, W]."""
+    """`frames(episode, idx)` -> the frozen encoder's output for those frames, f32 [t, v, p, W]."""
 
     def __init__(self, model: USS, store: EpisodeStore, device: torch.device | str = "cpu"):
         trains = [name for name, p in model.vision.named_parameters() if p.requires_grad]
@@ -52,6 +54,7 @@ class EncoderFeatureCache:
             )
         self.model, self.store, self.device = model, store, torch.device(device)
         self.fingerprint = encoder_fingerprint(model)
+        self._ort = _OrtEncoder(model) if self.device.type == "cpu" else None
         self._features: dict[int, np.ndarray] = {}
         self.encoded = 0  # episodes encoded by this instance (the rest were read from disk)
 
@@ -75,10 +78,55 @@ class EncoderFeatureCache:
         try:
             parts = []
             for start in range(0, frames.shape[0], _CHUNK_FRAMES):
-                images = normalised_images(np.array(frames[start : start + _CHUNK_FRAMES]), cfg).to(self.device)
-                out = self.model.image_features(images)  # [t' * v, 1 + p, W]
-                parts.append(out.unflatten(0, (images.shape[0], cfg.views)).to("cpu", torch.float32).numpy())
+                images = normalised_images(np.array(frames[start : start + _CHUNK_FRAMES]), cfg)  # [t', v, 3, h, w]
+                if self._ort is not None:
+                    out = self._ort(images.numpy())  # [t' * v, p, W]
+                else:
+                    out = self.model.image_features(images.to(self.device)).to("cpu", torch.float32).numpy()
+                parts.append(out.reshape(images.shape[0], cfg.views, *out.shape[1:]))
         finally:
             vision.train(was_training)
         save_cache_array(path, np.concatenate(parts))
         self.encoded += 1
+
+
+class _ImageFeatures(torch.nn.Module):
+    def __init__(self, model: USS):
+        super().__init__()
+        self.model = model
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.model.image_features(images)
+
+
+class _OrtEncoder:
+    """The frozen encoder exported to ONNX once and run by ONNX Runtime, as the served graph runs it: on a CPU
+    its convolutions run several times faster than torch's (the MobileNetV2 trunk at 128 px: about 7 ms against
+    27-57 ms per image on two cores), and the features are the ones the server's encoder computes."""
+
+    def __init__(self, model: USS):
+        import onnxruntime as ort
+
+        cfg = model.cfg
+        example = torch.zeros(1, cfg.views, 3, cfg.image_size, cfg.image_size)
+        buffer = io.BytesIO()
+        with warnings.catch_warnings():  # the tracer's notes on shape checks that hold for these shapes
+            warnings.simplefilter("ignore")
+            torch.onnx.export(
+                _ImageFeatures(model).eval(),
+                (example,),
+                buffer,
+                input_names=["images"],
+                output_names=["features"],
+                dynamic_axes={"images": {0: "b"}, "features": {0: "n"}},
+                opset_version=17,
+                dynamo=False,
+            )
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = torch.get_num_threads()
+        options.log_severity_level = 3
+        self.session = ort.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
+
+    def __call__(self, images: np.ndarray) -> np.ndarray:
+        """images f32 [b, v, 3, h, w] (normalised) -> features f32 [b * v, p, W]."""
+        return self.session.run(["features"], {"images": np.ascontiguousarray(images, np.float32)})[0]

@@ -1,4 +1,4 @@
-"""The shared view decoder (with the presence query) and the waypoint decoder (paper section 3.3).
+"""The shared view decoder (with the presence query), the target head and the waypoint decoder (section 3.3).
 
 Dims legend: n batch of views (b * v), b batch, v views, q abstraction queries (K_q), p tokens per view,
 m waypoints, c width.
@@ -47,6 +47,29 @@ class ViewDecoder(nn.Module):
             x = layer(x, z_fused, key_pos=key_pos)
         x = self.norm(x)
         return x[:, : self.num_queries], self.presence(x[:, self.num_queries]).squeeze(-1)
+
+
+class TargetHead(nn.Module):
+    """Per-token target logits on the target-conditioned tokens Z_f, and a presence logit per view read off them.
+
+    z_fused [n, p, c] -> (logits [n, p], presence [n]). The logits are trained by the token loss to mark the
+    prompted target's tokens (never a distractor's); the presence is the most target-like token's logit, scaled
+    and shifted by two learned numbers. With cfg.presence_from_tokens the model reports that presence instead
+    of the presence query's: the same weights judge every view, so no view can learn "never" from how rarely
+    the teacher's data shows the target there (docs/ARCHITECTURE.md, "Presence").
+    """
+
+    def __init__(self, cfg: USSConfig):
+        super().__init__()
+        self.logit = nn.Linear(cfg.dim, 1)
+        self.presence_scale = nn.Parameter(torch.ones(()))
+        self.presence_shift = nn.Parameter(torch.zeros(()))
+        self.gives_presence = cfg.presence_from_tokens
+
+    def forward(self, z_fused: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        logits = self.logit(z_fused)[..., 0]  # [n, p]
+        presence = self.presence_scale * logits.max(dim=-1).values + self.presence_shift  # [n]
+        return logits, presence
 
 
 class WaypointDecoder(nn.Module):

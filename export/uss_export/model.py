@@ -24,11 +24,12 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from uss_serve.model_config import USSConfig
+from uss_serve.model_config import VISION_KINDS, USSConfig, VisionConfig
 
 from .fusion import PromptFusion
-from .heads import ViewDecoder, WaypointDecoder
+from .heads import TargetHead, ViewDecoder, WaypointDecoder
 from .memory import MemoryEncoder
+from .mobilenet import MobileNetV2Trunk, load_mobilenet_checkpoint
 from .pe import LoadReport, TextTransformer, VisionTransformer, load_text_checkpoint, load_vision_checkpoint
 from .petr import PETRCode
 from .prompts import PromptEncoder
@@ -53,15 +54,34 @@ def check_input(name: str, x: torch.Tensor, shape: tuple[int | None, ...], dtype
         raise ValueError(f"{name}: expected a floating-point tensor, got {x.dtype}")
 
 
+def build_image_encoder(cfg: VisionConfig) -> nn.Module:
+    """The image encoder `cfg.kind` names: images [n, 3, h, w] -> tokens ([n, 1 + p, W] for a ViT, CLS first)."""
+    if cfg.kind == "pe-vit":
+        return VisionTransformer(cfg)
+    if cfg.kind == "mobilenet-v2":
+        return MobileNetV2Trunk(cfg)
+    raise ValueError(f"vision.kind: expected one of {', '.join(VISION_KINDS)}, got {cfg.kind!r}")
+
+
 class StepOutput(NamedTuple):
     waypoints: torch.Tensor  # [b, m, 2] metres, robot frame
     presence_logits: torch.Tensor  # [b, v]
     frame_tokens: torch.Tensor  # [b, v, p, c]
+    target_logits: torch.Tensor  # [b, v, p], per token: is this the prompted target
     state: torch.Tensor  # [b, v * q, c], S_t (the world model's input)
 
 
+class ViewOutput(NamedTuple):
+    """What the representation pathway gives per view (n = b * v views)."""
+
+    state: torch.Tensor  # [n, q, c], S^
+    presence_logits: torch.Tensor  # [n]
+    target_logits: torch.Tensor  # [n, p]
+
+
 class Representation(nn.Module):
-    """Projection, memory, fusion, PETR code and view decoder, on views stacked into the batch (n = b * v)."""
+    """Projection, memory, fusion, PETR code, view decoder and target head, on views stacked into the batch
+    (n = b * v)."""
 
     def __init__(self, cfg: USSConfig):
         super().__init__()
@@ -70,10 +90,11 @@ class Representation(nn.Module):
         self.fusion = PromptFusion(cfg)
         self.petr = PETRCode(cfg)
         self.decoder = ViewDecoder(cfg)
+        self.target = TargetHead(cfg)
 
     def project(self, features: torch.Tensor) -> torch.Tensor:
-        """Vision tower output [n, 1 + p, W] -> frame tokens V [n, p, c] (CLS dropped)."""
-        return self.proj(features[:, 1:])
+        """Image-encoder tokens [n, p, W] -> frame tokens V [n, p, c]."""
+        return self.proj(features)
 
     def forward(
         self,
@@ -86,15 +107,15 @@ class Representation(nn.Module):
         intrinsics: torch.Tensor,
         poses: torch.Tensor,
         geometry_valid: torch.Tensor,
-        return_fused: bool = False,
-    ) -> tuple[torch.Tensor, ...]:
-        """All inputs per view ([n, ...]) -> (S^ [n, q, c], presence logits [n]), and with `return_fused` also
-        the target-conditioned tokens Z_f [n, p, c] (training reads them for the auxiliary token loss)."""
+    ) -> ViewOutput:
+        """All inputs per view ([n, ...]) -> S^, presence logits and per-token target logits."""
         z = self.memory(frame_tokens, memory, memory_age, memory_valid)  # [n, p, c]
         queries, z_fused = self.fusion(z, prompt_tokens, prompt_mask)  # [n, q, c], [n, p, c]
         key_pos = self.petr(intrinsics, poses, geometry_valid).to(z_fused.dtype)  # [n, p, c]
-        state, presence = self.decoder(queries, z_fused, key_pos)
-        return (state, presence, z_fused) if return_fused else (state, presence)
+        state, query_presence = self.decoder(queries, z_fused, key_pos)
+        target_logits, token_presence = self.target(z_fused)  # [n, p], [n]
+        presence = token_presence if self.target.gives_presence else query_presence
+        return ViewOutput(state, presence, target_logits)
 
 
 class USS(nn.Module):
@@ -109,15 +130,13 @@ class USS(nn.Module):
             raise ValueError(f"planner_init: expected 'trunc_normal' or 'xavier', got {planner_init!r}")
         self.cfg = cfg
         self.objective = objective or Objective(lambda_wm=0.0)
-        self.vision = VisionTransformer(cfg.vision)  # initialises itself (pe.py) or loads PE-Spatial
+        self.vision = build_image_encoder(cfg.vision)  # initialises itself, or loads released weights
         self.text = TextTransformer(cfg.text)  # likewise, PE-Core; frozen in training
         self.representation = Representation(cfg)
         self.prompts = PromptEncoder(cfg)
         self.waypoint_head = WaypointDecoder(cfg)
         objective = self.objective
         self.world_model = WorldModel(cfg) if objective.world_model else None
-        # Per-token "is this the prompted target" logit on Z_f, for the auxiliary token loss.
-        self.target_token_head = nn.Linear(cfg.dim, 1) if objective.lambda_token > 0 else None
         # The target's robot-frame (x, y) in metres read off S_t, for the auxiliary position loss.
         state_width = cfg.views * cfg.num_queries * cfg.dim
         self.target_position_head = nn.Linear(state_width, 2) if objective.lambda_pos > 0 else None
@@ -135,7 +154,7 @@ class USS(nn.Module):
         The PE towers are left to pe.py's init and the released checkpoints.
         """
         planner = [self.representation, self.prompts, self.waypoint_head]
-        planner += [m for m in (self.world_model, self.target_token_head, self.target_position_head) if m is not None]
+        planner += [m for m in (self.world_model, self.target_position_head) if m is not None]
         for part in planner:
             for module in part.modules():
                 if isinstance(module, nn.Linear):
@@ -152,7 +171,8 @@ class USS(nn.Module):
                     nn.init.zeros_(module.bias)
                 else:  # learned embeddings and queries held directly by a module (ParameterDict included)
                     for param in module.parameters(recurse=False):
-                        nn.init.normal_(param, std=_INIT_STD)
+                        if param.dim() > 0:  # scalars (the target head's presence scale, shift) keep their own
+                            nn.init.normal_(param, std=_INIT_STD)
 
     @torch.no_grad()
     def reset_ema(self) -> None:
@@ -161,7 +181,10 @@ class USS(nn.Module):
             self.ema_pathway.load_state_dict(self.representation.state_dict())
 
     def load_pretrained_vision(self, source: str | os.PathLike | dict) -> LoadReport:
-        """Fill the image encoder from a PE-Spatial checkpoint (path or state dict)."""
+        """Fill the image encoder from its released weights (path or state dict): a PE-Spatial checkpoint for a
+        ViT, the ImageNet MobileNetV2 weights for a MobileNetV2 trunk."""
+        if isinstance(self.vision, MobileNetV2Trunk):
+            return load_mobilenet_checkpoint(self.vision, source)
         return load_vision_checkpoint(self.vision, source)
 
     def load_pretrained_text(self, source: str | os.PathLike | dict) -> LoadReport:
@@ -189,10 +212,11 @@ class USS(nn.Module):
 
     # --- forward pieces -------------------------------------------------------------------------------------
     def image_features(self, images: torch.Tensor) -> torch.Tensor:
-        """images [b, v, 3, h, w] (normalised) -> vision tower output [b * v, 1 + p, W]."""
+        """images [b, v, 3, h, w] (normalised) -> image-encoder tokens [b * v, p, W] (a ViT's CLS dropped)."""
         hw = self.cfg.image_size
         check_input("images", images, (None, self.cfg.views, 3, hw, hw))
-        return self.vision(images.reshape(-1, 3, hw, hw))
+        tokens = self.vision(images.reshape(-1, 3, hw, hw))
+        return tokens if isinstance(self.vision, MobileNetV2Trunk) else tokens[:, 1:]
 
     def sparse_state(
         self,
@@ -206,10 +230,9 @@ class USS(nn.Module):
         intrinsics: torch.Tensor,
         poses: torch.Tensor,
         geometry_valid: torch.Tensor,
-        return_fused: bool = False,
-    ) -> tuple[torch.Tensor, ...]:
+    ) -> ViewOutput:
         """Run `pathway` (online or EMA) per view: frame_tokens [b*v, p, c] and contract-shaped inputs ->
-        (S_t [b, v * q, c], presence logits [b, v]), and with `return_fused` also Z_f [b, v, p, c]."""
+        S_t [b, v * q, c], presence logits [b, v] and target logits [b, v, p]."""
         cfg = self.cfg
         v, s, p, c, l = cfg.views, cfg.memory_slots, cfg.num_tokens, cfg.dim, cfg.prompt_length
         check_input("prompt_tokens", prompt_tokens, (None, l, c))
@@ -234,10 +257,9 @@ class USS(nn.Module):
             intrinsics.reshape(-1, 4),  # [n, 4]
             poses.reshape(-1, 7),  # [n, 7]
             per_view(geometry_valid),  # [n]
-            return_fused=return_fused,
         )
-        state, presence = out[0].reshape(-1, v * cfg.num_queries, c), out[1].reshape(-1, v)
-        return (state, presence, out[2].reshape(-1, v, p, c)) if return_fused else (state, presence)
+        state = out.state.reshape(-1, v * cfg.num_queries, c)
+        return ViewOutput(state, out.presence_logits.reshape(-1, v), out.target_logits.reshape(-1, v, p))
 
     def step(
         self,
@@ -254,7 +276,7 @@ class USS(nn.Module):
         """One control step on the step-graph inputs (model_config.STEP_INPUTS)."""
         cfg = self.cfg
         frame_tokens = self.representation.project(self.image_features(images))  # [n, p, c]
-        state, presence = self.sparse_state(
+        state, presence, target = self.sparse_state(
             self.representation,
             frame_tokens,
             prompt_tokens,
@@ -267,7 +289,8 @@ class USS(nn.Module):
             geometry_valid,
         )
         waypoints = self.waypoint_head(state)  # [b, m, 2]
-        return StepOutput(waypoints, presence, frame_tokens.reshape(-1, cfg.views, cfg.num_tokens, cfg.dim), state)
+        frame_tokens = frame_tokens.reshape(-1, cfg.views, cfg.num_tokens, cfg.dim)
+        return StepOutput(waypoints, presence, frame_tokens, target, state)
 
     def encode_text(
         self, token_ids: torch.Tensor, noun_index: torch.Tensor, noun_mask: torch.Tensor
@@ -313,7 +336,7 @@ class StepGraph(nn.Module):
         intrinsics: torch.Tensor,
         poses: torch.Tensor,
         geometry_valid: torch.Tensor,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         out = self.model.step(
             images,
             prompt_tokens,
@@ -325,7 +348,7 @@ class StepGraph(nn.Module):
             poses,
             geometry_valid,
         )
-        return out.waypoints, out.presence_logits, out.frame_tokens
+        return out.waypoints, out.presence_logits, out.frame_tokens, out.target_logits
 
 
 class TextGraph(nn.Module):

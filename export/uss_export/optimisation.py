@@ -28,7 +28,7 @@ def apply_freezing(model: USS, trainable_vision_blocks: int) -> dict[str, int]:
 
     Returns the trainable and frozen parameter counts (elements).
     """
-    blocks = model.vision.transformer.resblocks
+    blocks = model.vision.blocks
     keep = trainable_vision_blocks
     if not 0 <= keep <= len(blocks):
         raise ValueError(f"trainable_vision_blocks: expected 0..{len(blocks)}, got {keep}")

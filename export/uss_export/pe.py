@@ -151,6 +151,11 @@ class VisionTransformer(nn.Module):
         self.register_buffer("rope_sin", sin, persistent=False)
         init_weights(self)
 
+    @property
+    def blocks(self) -> nn.ModuleList:
+        """The encoder's blocks in order (freezing trains the last of them)."""
+        return self.transformer.resblocks
+
     def forward(self, x: Tensor) -> Tensor:
         """x [b, 3, h, w] normalised (mean/std 0.5) -> tokens [b, 1 + p, c], CLS first."""
         patch = self.cfg.patch_size

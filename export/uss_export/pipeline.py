@@ -16,6 +16,8 @@ stage it was in (a training stage from its last checkpoint). The simulator runs 
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import subprocess
 import sys
 import time
@@ -27,6 +29,7 @@ from uss_serve.local_server import LocalServer
 from uss_serve.model_config import get_config
 
 from .exporter import build_model, export_model
+from .mobilenet import LICENCE, mobilenet_v2_weights
 from .pretrain_vision import pretrain
 from .recipe import Recipe
 from .trainer import StageRun, train_stage
@@ -121,12 +124,21 @@ class Pipeline:
             _run_module("uss_sim.dataset_cli", args)
 
     def vision(self) -> None:
+        """The image encoder's weights, OUT/vision/encoder.pt: the released ImageNet MobileNetV2 weights for a
+        MobileNetV2 trunk, else the recipe's pretraining in the simulator (none at 0 steps)."""
+        encoder = self.out / "vision" / "encoder.pt"
+        if get_config(self.recipe.model).vision.kind == "mobilenet-v2":
+            weights = mobilenet_v2_weights(_weights_cache())
+            encoder.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(weights, encoder)
+            print(f"uss-train: image encoder weights {weights.name} ({LICENCE})", file=sys.stderr)
+            return
         if self.recipe.encoder_pretraining_steps == 0:
             return
         pretrain(
             self.recipe.model,
             [self.out / "data"],
-            self.out / "vision" / "encoder.pt",
+            encoder,
             steps=self.recipe.encoder_pretraining_steps,
             cache=self.cache,
             threads=self.machine.threads,
@@ -172,6 +184,11 @@ class Pipeline:
     def _export(self, checkpoint: Path, out: Path) -> None:
         model, provenance = build_model("", str(checkpoint))
         export_model(model, out, provenance)
+
+
+def _weights_cache() -> Path:
+    """Where downloaded encoder weights are kept between runs: $XDG_CACHE_HOME/uss-serve (~/.cache/uss-serve)."""
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "uss-serve"
 
 
 def _run_module(module: str, args: list[str]) -> None:

@@ -122,6 +122,15 @@ _TINY_SIM = Recipe(
     optimiser=Optimiser(backbone_lr_mult=1.0, trainable_vision_blocks=0, planner_init="xavier"),
 )
 
+# The tiny planner on the frozen ImageNet MobileNetV2 trunk (its released weights; no pretraining in the sim).
+_TINY_MNV2 = dataclasses.replace(
+    _TINY_SIM,
+    name="tiny-mnv2",
+    model="tiny-mnv2",
+    description="the tiny planner on a frozen ImageNet MobileNetV2 trunk, presence from its target head",
+    encoder_pretraining_steps=0,
+)
+
 # The same recipe at the smallest sizes that run every stage: for tests and a first try of the pipeline.
 _DEBUG = dataclasses.replace(
     _TINY_SIM,
@@ -135,7 +144,7 @@ _DEBUG = dataclasses.replace(
     probe_windows=2,
 )
 
-RECIPES: dict[str, Recipe] = {r.name: r for r in (_TINY_SIM, _DEBUG)}
+RECIPES: dict[str, Recipe] = {r.name: r for r in (_TINY_SIM, _TINY_MNV2, _DEBUG)}
 DEFAULT_RECIPE = "tiny-sim"
 
 

@@ -26,6 +26,7 @@ from .checkpoints import TrainingCheckpoint, load_training_checkpoint, save_trai
 from .curves import plot_curves
 from .data import EpisodeStore, WindowSampler
 from .feature_cache import EncoderFeatureCache
+from .mobilenet import LICENCE, WEIGHTS_SHA256, WHEEL_MEMBER
 from .model import USS
 from .optimisation import apply_freezing, build_optimizer, cosine_schedule, train_step
 from .probe import probe
@@ -196,6 +197,8 @@ class _Run:
             "init": self.run.init.name if self.run.init else None,
             "vision_checkpoint": self.run.vision_checkpoint.name if self.run.vision_checkpoint else None,
         }
+        if self.run.vision_checkpoint is not None and self.cfg.vision.kind == "mobilenet-v2":
+            meta["image_encoder"] = {"weights": WHEEL_MEMBER, "sha256": WEIGHTS_SHA256, "licence": LICENCE}
         if init is not None:
             meta["init_meta"] = {k: init.meta.get(k) for k in ("trained_on", "identity", "steps")}
         if resumed is not None:  # keep what later tools added, and what the first invocation recorded

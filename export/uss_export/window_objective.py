@@ -65,7 +65,7 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
     p, c = cfg.num_tokens, cfg.dim
     geometry = (batch.intrinsics, batch.poses, batch.geometry_valid)
 
-    def encode(images: torch.Tensor) -> torch.Tensor:  # [b, t', v, 3, h, w] -> [b, t', v, 1+p, W]
+    def encode(images: torch.Tensor) -> torch.Tensor:  # [b, t', v, 3, h, w] -> [b, t', v, p, W]
         return model.image_features(images.flatten(0, 1)).unflatten(0, (b, images.shape[1], v))
 
     # The image encoder sees all frames of the window at once; everything after it is causal in time.
@@ -75,21 +75,21 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
                 "features: precomputed encoder output given, but the image encoder trains "
                 "(trainable_vision_blocks > 0); give images"
             )
-        features = batch.features  # [b, t, v, 1+p, W]
+        features = batch.features  # [b, t, v, p, W]
     else:
         parts = []
         if k:
             with torch.no_grad():
                 parts.append(encode(batch.images[:, :k]))
         parts.append(encode(batch.images[:, k:]))
-        features = torch.cat(parts, dim=1)  # [b, t, v, 1+p, W]
+        features = torch.cat(parts, dim=1)  # [b, t, v, p, W]
     tokens = model.representation.project(features.flatten(0, 2)).reshape(b, t_len, v, p, c)  # [b, t, v, p, c]
     prompt_tokens, prompt_mask, anchor = encode_window_prompt(model, batch, tokens[:, 0])
 
-    token_head = model.target_token_head
-    if token_head is not None and batch.target_tokens is None:
-        raise ValueError("target_tokens: required by the auxiliary token loss (lambda_token > 0), got None")
     objective = model.objective
+    token_loss = objective.lambda_token > 0
+    if token_loss and batch.target_tokens is None:
+        raise ValueError("target_tokens: required by the token loss (lambda_token > 0), got None")
     if objective.lambda_attn > 0 and batch.target_tokens is None:
         raise ValueError("target_tokens: required by the auxiliary attention loss (lambda_attn > 0), got None")
     position_head = model.target_position_head
@@ -114,14 +114,13 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
                 prompt_mask,
                 *memory,
                 *geometry,
-                return_fused=token_head is not None,
-            )  # [b, v*q, c], [b, v] (, Z_f [b, v, p, c])
+            )  # S_t [b, v*q, c], presence [b, v], target logits [b, v, p]
             if attended:  # head 0 of every decoder layer, the K_q query rows (not the presence query's)
                 rows = [attn.weights[:, 0, : cfg.num_queries] for attn in attended]  # each [b*v, q, p]
                 attention.append(torch.cat(rows, dim=1).reshape(b, v, -1, p))  # [b, v, layers*q, p]
-        state, presence = out[:2]
-        if token_head is not None:
-            token_logits.append(token_head(out[2])[..., 0])  # [b, v, p]
+        state, presence = out.state, out.presence_logits
+        if token_loss:
+            token_logits.append(out.target_logits)  # [b, v, p]
         plans.append(model.waypoint_head(state))  # [b, m, 2]
         if position_head is not None:
             positions.append(position_head(state.flatten(1)))  # [b, 2]
@@ -142,7 +141,7 @@ def window_loss(model: USS, batch: WindowBatch | Mapping) -> LossTerms:
             targets = [
                 model.sparse_state(
                     ema, ema_tokens[:, i].reshape(b * v, p, c), prompt_tokens, prompt_mask, *memories[i + 1], *geometry
-                )[0]
+                ).state
                 for i in range(steps - 1)
             ]  # memories[i + 1]: the memory the online model saw at that next frame
         wm_target = torch.stack(targets, dim=1).flatten(0, 1)  # [b*(steps-1), v*q, c]

@@ -22,7 +22,7 @@ from .episodes import MAX_STEPS
 from .sim_robot import CONTROL_DT, SimRobot
 from .teacher import Teacher
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: every view's person segmentation ("people")
 NOISE_SCALE = np.array([0.25, 0.15, 0.3])  # (m/s, m/s, rad/s) of command noise at noise = 1
 
 
@@ -48,11 +48,12 @@ def record_episode(
     robot.reset(seed, split)
     if start is not None:
         start()
-    frames, wps, vis, cmds, tcmds, rposes, tposes, pixels = [], [], [], [], [], [], [], []
+    frames, people, wps, vis, cmds, tcmds, rposes, tposes, pixels = [], [], [], [], [], [], [], [], []
     while not robot.done:
         plan = teacher.plan(robot.world)  # the label for the state the robot is actually in
         tcmd = plan_to_velocity(plan.waypoints, teacher.waypoint_dt, teacher.limits)
         frames.append(robot.frames().copy())
+        people.append(robot.segmentation() + 1)  # 0 no person, 1 the target, k + 1 person k
         wps.append(plan.waypoints)
         vis.append(plan.visibility)
         rposes.append(robot.world.robot_pose.copy())
@@ -93,6 +94,7 @@ def record_episode(
     }
     return {
         "frames": np.stack(frames).astype(np.uint8),  # [t, v, h, w, 3]
+        "people": np.stack(people).astype(np.uint8),  # [t, v, h, w] person index + 1 per pixel, 0 = none
         "waypoints": np.stack(wps).astype(np.float32),  # [t, m, 2]
         "visibility": np.stack(vis).astype(bool),  # [t, v]
         "commands": np.stack(cmds).astype(np.float32),  # [t, 3]
@@ -143,7 +145,7 @@ def generate(
     noise: float = 0.0,
 ) -> list[Path]:
     """Write the episodes of `seeds` (one process; `dataset_cli` spreads seeds over workers)."""
-    robot = SimRobot(views=views, image_size=image_size, max_steps=max_steps)
+    robot = SimRobot(views=views, image_size=image_size, max_steps=max_steps, segment_views=True)
     paths = []
     try:
         for seed in seeds:

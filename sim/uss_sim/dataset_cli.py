@@ -28,7 +28,9 @@ _args: dict = {}
 def _init_worker(args: dict) -> None:
     global _robot, _args
     _args = args
-    _robot = SimRobot(views=args["views"], image_size=args["image_size"], max_steps=args["max_steps"])
+    _robot = SimRobot(
+        views=args["views"], image_size=args["image_size"], max_steps=args["max_steps"], segment_views=True
+    )
 
 
 def _one(seed: int) -> tuple[int, str, int, str]:

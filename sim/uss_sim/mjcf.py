@@ -77,7 +77,7 @@ def scene_mjcf(scene: SceneLayout, people: list[Appearance], rig: CameraRig) -> 
   <statistic extent="10" center="{_v(scene.width / 2, scene.depth / 2, 1)}"/>
   <visual>
     <quality shadowsize="0" offsamples="0" numslices="10" numstacks="5" numquads="1"/>
-    <global offwidth="{rig.image_size * (rig.views + 1)}" offheight="{rig.image_size}"/>
+    <global offwidth="{rig.image_size * 2 * rig.views}" offheight="{rig.image_size}"/>
     <headlight ambient="{_v(amb, amb, amb)}" diffuse="{_v(hd, hd, hd)}" specular="0 0 0"/>
     <map znear="0.005" zfar="6"/>
   </visual>

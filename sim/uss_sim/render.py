@@ -1,8 +1,8 @@
-"""Offscreen rendering of the robot's cameras and the front camera's segmentation in one GPU read-back.
+"""Offscreen rendering of the robot's cameras and their person segmentation in one GPU read-back.
 
 On Mesa's software rasteriser the cost of a render is mostly per call and per read-back (REFERENCE.md
 section 9), so every view is drawn into its own viewport of one offscreen framebuffer, side by side, and
-the segmentation view into the viewport after them; one `mjr_readPixels` fetches them all. This is about
+the segmentation views into the viewports after them; one `mjr_readPixels` fetches them all. This is about
 30% faster than a `mujoco.Renderer` call per view.
 
 Set MUJOCO_GL=egl (the package does so on import unless it is already set) before mujoco is first imported.
@@ -25,11 +25,11 @@ class ViewRenderer:
 
     def __init__(self, model: mujoco.MjModel, size: int, cameras: list[int], geom_person: np.ndarray):
         self.model, self.size, self.cameras = model, size, list(cameras)
-        width = size * (len(cameras) + 1)
+        width = size * 2 * len(cameras)  # every view, in colour and in segmentation
         if model.vis.global_.offwidth < width or model.vis.global_.offheight < size:
             raise ValueError(
                 f"model offscreen buffer is {model.vis.global_.offwidth}x{model.vis.global_.offheight} px; "
-                f"{len(cameras)} views and a segmentation view at {size} px need {width}x{size}"
+                f"{len(cameras)} views in colour and segmentation at {size} px need {width}x{size}"
             )
         try:
             self._gl = mujoco.GLContext(width, size)
@@ -51,9 +51,9 @@ class ViewRenderer:
         self._closed = False
 
     def render(
-        self, data: mujoco.MjData, rgb: bool, seg_camera: int | None
+        self, data: mujoco.MjData, rgb: bool, seg_views: tuple[int, ...] = ()
     ) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """(frames uint8 [v, h, w, 3] or None, person index int32 [h, w] of `seg_camera` or None).
+        """(frames uint8 [v, h, w, 3] or None, person index int32 [len(seg_views), h, w] or None).
 
         Person index: 0 for the target, k for person k, -1 where no person is seen."""
         if self._closed:
@@ -64,9 +64,9 @@ class ViewRenderer:
         views = list(range(n)) if rgb else []
         for slot, v in enumerate(views):
             self._draw(data, self.cameras[v], slot, segment=False)
-        if seg_camera is not None:
-            self._draw(data, self.cameras[seg_camera], len(views), segment=True)
-        used = len(views) + (seg_camera is not None)
+        for slot, v in enumerate(seg_views, start=len(views)):
+            self._draw(data, self.cameras[v], slot, segment=True)
+        used = len(views) + len(seg_views)
         if used == 0:
             return None, None
         out = self._buffer[: s * used * s * 3].reshape(s, used * s, 3)
@@ -74,8 +74,8 @@ class ViewRenderer:
         out = out[::-1]  # OpenGL rows run bottom-up
         frames = np.stack([out[:, k * s : (k + 1) * s] for k in range(len(views))]) if views else None
         seg = None
-        if seg_camera is not None:
-            seg = self._decode(out[:, len(views) * s : (len(views) + 1) * s])
+        if seg_views:
+            seg = np.stack([self._decode(out[:, k * s : (k + 1) * s]) for k in range(len(views), used)])
         flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = False
         return frames, seg
 

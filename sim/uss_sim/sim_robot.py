@@ -53,15 +53,20 @@ class SimRobot:
         max_steps: int = MAX_STEPS,
         limits: VelocityLimits | None = None,
         render_frames: bool = True,
+        segment_views: bool = False,
     ):
         """render_frames: draw the camera frames at every step together with the metric's segmentation (one
-        GPU read-back); False for privileged policies that never look, frames() then renders on demand."""
+        GPU read-back); False for privileged policies that never look, frames() then renders on demand.
+        segment_views: also segment every view's people in that read-back (`segmentation()`, for training
+        labels); otherwise only the front view's, which the metric needs."""
         self.rig = CameraRig(check_views(views), image_size, hfov)
         if not (isinstance(max_steps, int) and max_steps > 0):
             raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
         self.max_steps = max_steps
         self.limits = limits or VelocityLimits()  # the base saturates commands at the server's default limits
         self.render_frames = bool(render_frames)
+        self._seg_views = tuple(range(self.rig.views)) if segment_views else (0,)
+        self._segmentation: np.ndarray | None = None  # int32 [len(seg_views), h, w] of step _frames_step
         self.rule = VisibilityRule.for_camera(image_size, hfov)
         self.world: World | None = None
         self.spec: EpisodeSpec | None = None
@@ -107,7 +112,7 @@ class SimRobot:
             raise RuntimeError(f"episode seed {seed} split {split}: no start with the target visible in 60 tries")
         self.prompts = prompts
         self.target_pixels = int(prompts.mask.sum())
-        self._frames, _ = self.world.render(rgb=True, seg_view=None)
+        self._frames, self._segmentation = self.world.render(rgb=True, seg_views=self._seg_views)
         self._frames_step = 0
         self.tracker = EpisodeTracker(self.rule, self.spec.wait_steps, self.max_steps)
         self.step_count = 0
@@ -124,9 +129,17 @@ class SimRobot:
         """RGB frames uint8 [v, h, w, 3] of the current step (rendered at most once per step)."""
         self._require_episode()
         if self._frames_step != self.step_count:
-            self._frames, _ = self.world.render(rgb=True, seg_view=None)
+            self._frames, self._segmentation = self.world.render(rgb=True, seg_views=self._seg_views)
             self._frames_step = self.step_count
         return self._frames
+
+    def segmentation(self) -> np.ndarray:
+        """Person index int32 [v, h, w] of every view at the current step (0 = target, k = person k, -1 = none);
+        needs segment_views=True."""
+        if len(self._seg_views) != self.rig.views:
+            raise RuntimeError("segmentation(): this SimRobot segments only the front view (segment_views=False)")
+        self.frames()  # renders colour and segmentation of this step together when not done yet
+        return self._segmentation
 
     def apply(self, vx: float, vy: float, yaw_rate: float) -> bool:
         """Execute one 0.1 s control step: (vx, vy) m/s and yaw_rate rad/s in the robot frame.
@@ -148,10 +161,10 @@ class SimRobot:
         self.wall_contacts += int(wall)
         self.person_contacts += int(person)
         self.step_count += 1
-        frames, seg = w.render(rgb=self.render_frames, seg_view=0)
+        frames, seg = w.render(rgb=self.render_frames, seg_views=self._seg_views)
         if frames is not None:
-            self._frames, self._frames_step = frames, self.step_count
-        self.target_pixels = int((seg == 0).sum())
+            self._frames, self._segmentation, self._frames_step = frames, seg, self.step_count
+        self.target_pixels = int((seg[0] == 0).sum())  # the front view's, as EVT-Bench counts
         target = w.walkers[0]
         since = target.steps_since_finish if target.finished else None
         return self.tracker.update(self.distance(), self.target_pixels, since)

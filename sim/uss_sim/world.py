@@ -130,14 +130,16 @@ class World:
         return hit_static, hit_person
 
     # --- rendering ----------------------------------------------------------------------------------------
-    def render(self, rgb: bool = True, seg_view: int | None = 0) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """(RGB frames uint8 [v, h, w, 3] of every view or None, person index int32 [h, w] of `seg_view` or
+    def render(
+        self, rgb: bool = True, seg_views: tuple[int, ...] = (0,)
+    ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(RGB frames uint8 [v, h, w, 3] of every view or None, person index int32 [len(seg_views), h, w] or
         None) as the robot's cameras see now. Person index: 0 target, k person k, -1 none."""
-        return self.renderer.render(self.data, rgb, seg_view)
+        return self.renderer.render(self.data, rgb, seg_views)
 
     def person_segmentation(self, view: int) -> np.ndarray:
         """Per-pixel person index int32 [h, w] (0 = target, -1 = no person) in `view`."""
-        return self.renderer.render(self.data, False, view)[1]
+        return self.renderer.render(self.data, False, (view,))[1][0]
 
     # --- the target's geometry (for prompts and the teacher's labels) -------------------------------------
     def keypoints(self, person: int = 0) -> np.ndarray:

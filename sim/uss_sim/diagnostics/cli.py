@@ -1,6 +1,7 @@
 """`uss-sim-diagnose`: the diagnostics, one subcommand each.
 
 uss-sim-diagnose degraded-teacher --sees front --aim-scale 0.33 --split dt --episodes 20
+uss-sim-diagnose perception --model uss.onnx --data heldout --prompt box --out perception_box
 """
 
 from __future__ import annotations
@@ -8,17 +9,18 @@ from __future__ import annotations
 import argparse
 import sys
 
-from . import degraded_teacher
+from . import degraded_teacher, perception
 
 # Each adds its subcommand with add_parser(subparsers), whose `run` default takes the parsed arguments.
-DIAGNOSTICS = (degraded_teacher,)
+DIAGNOSTICS = (degraded_teacher, perception)
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="uss-sim-diagnose",
-        description="Runs that explain a model's uss-eval figures rather than produce them: each changes a policy "
-        "on purpose and scores it the way uss-eval does. None of them is a baseline.",
+        description="Measurements that explain a model's uss-eval figures rather than produce them: what its "
+        "perception gets right on recorded frames, and what each of its deficits costs a privileged teacher. "
+        "None of them is a baseline.",
     )
     subparsers = p.add_subparsers(dest="diagnostic", required=True, title="diagnostics")
     for diagnostic in DIAGNOSTICS:
