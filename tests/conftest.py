@@ -1,12 +1,16 @@
 """Shared pytest setup: benchmark tests run only when asked for with `-m bench`; torch runs on one thread."""
 
 import importlib.util
+import os
 import sys
 
 import pytest
 
 
 def pytest_configure(config: pytest.Config) -> None:
+    # Every `python -m ...` a test starts runs from the checkout: keep the working directory off its sys.path
+    # (as `python -P` does) so that it imports the installed packages, as a user's would, not the source tree.
+    os.environ["PYTHONSAFEPATH"] = "1"
     # torch._dynamo (imported lazily when an AdamW optimiser is built) segfaults when it is first loaded after
     # MuJoCo's EGL renderer has started in the same process; load it up front whenever torch is installed.
     if importlib.util.find_spec("torch") is not None:

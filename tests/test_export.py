@@ -228,8 +228,8 @@ def test_world_model_and_ema_are_not_exported(exported) -> None:
     model, paths = exported
     inference = dict(model.inference_named_parameters())
     training_only = {n for n, _ in model.named_parameters()} - set(inference)
-    assert training_only, "the model should have training-only (world model, EMA, target heads) parameters"
-    heads = ("world_model", "ema", "target_token_head", "target_position_head")
+    assert training_only, "the model should have training-only (world model, EMA, position head) parameters"
+    heads = ("world_model", "ema", "target_position_head")
     assert all(any(h in n for h in heads) for n in training_only)
     exported_sizes = _initializer_elements(paths)
     names = {n.removeprefix("model.") for n in exported_sizes}

@@ -90,7 +90,7 @@ def test_cached_features_give_the_images_losses_and_gradients(store, prompt):
     sampler.features = EncoderFeatureCache(model, store)
     cached = sampler.sample(0, 3, prompt)
     assert cached.images is None and plain.features is None
-    assert cached.features.shape == (*plain.images.shape[:3], 1 + CFG.num_tokens, CFG.vision.width)
+    assert cached.features.shape == (*plain.images.shape[:3], CFG.num_tokens, CFG.vision.width)
     want_terms, want_grads = loss_and_grads(model, plain)
     got_terms, got_grads = loss_and_grads(model, cached)
     assert want_terms["waypoint"] > 0 and want_grads
@@ -114,7 +114,7 @@ def test_an_episode_is_encoded_once_and_read_back(sim_data, tmp_path):
     with torch.no_grad():
         frames = D.normalised_images(store.episode(1)["frames"][[3]], CFG)
         direct = model.image_features(frames).unflatten(0, (1, CFG.views))
-    torch.testing.assert_close(a[1:2], direct, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(a[1:2], direct, rtol=1e-5, atol=1e-5)  # the cache runs the encoder in ORT
 
 
 def test_another_encoder_never_reads_these_features(store):

@@ -75,6 +75,7 @@ def test_wrappers_give_the_contract_shapes(model: USS, graph: str, batch: int) -
         "waypoints": (b, m, 2),
         "presence_logits": (b, v),
         "frame_tokens": (b, v, p, c),
+        "target_logits": (b, v, p),
         "prompt_tokens": (b, l, c),
         "prompt_mask": (b, l),
         "box_tokens": (b, CFG.box_tokens, c),

@@ -24,7 +24,7 @@ def write_self_signed(folder: Path) -> tuple[Path, Path]:
     """A certificate for 127.0.0.1, valid for a day, and its key, as PEM files."""
     key = ec.generate_private_key(ec.SECP256R1())
     name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "uss-serve test")])
-    now = dt.datetime.now(dt.timezone.utc)
+    now = dt.datetime.now(dt.UTC)
     cert = (
         x509.CertificateBuilder()
         .subject_name(name)

@@ -29,7 +29,7 @@ def test_teacher_is_near_perfect_on_stt():
 
 
 def test_dataset_episode_round_trip(tmp_path):
-    robot = SimRobot(views=3, image_size=64, max_steps=12)
+    robot = SimRobot(views=3, image_size=64, max_steps=12, segment_views=True)
     try:
         ep = record_episode(robot, seed=3, split="dt", noise=0.3)
     finally:

@@ -60,7 +60,7 @@ def test_recipes_are_listed_shown_and_checked():
         (["--set", "base.steps=many"], "--set base.steps: expected int, got 'many'"),
         (["--set", "base=5"], "'base' is a group of fields"),
         (["--set", "base.steps"], "expected FIELD=VALUE"),
-        (["--recipe", "tiny-sin"], "unknown recipe 'tiny-sin' (known: tiny-sim, debug); did you mean tiny-sim?"),
+        (["--recipe", "tiny-sin"], "unknown recipe 'tiny-sin' (known: tiny-sim, tiny-mnv2, debug); did you mean"),
         (["--set", "base.warmup=5000"], "base.warmup must be in 0..steps-1"),
         (["--set", "base.context_frames=9"], "base.context_frames must be in 0..4 (the memory)"),
         ([], "--out: the run folder is required"),

@@ -178,7 +178,7 @@ def test_dagger_episodes_are_relabelled_by_the_teacher(tmp_path):
     from uss_sim.policies import StillPolicy
     from uss_sim.sim_robot import SimRobot
 
-    robot = SimRobot(views=3, image_size=128, max_steps=8)
+    robot = SimRobot(views=3, image_size=128, max_steps=8, segment_views=True)
     try:
         index = collect(robot, StillPolicy(), tmp_path, "dt", [11], ("box",), progress=False)
     finally:
@@ -197,7 +197,7 @@ def test_folder_weights_share_the_draws_between_folders(sim_data, tmp_path):
     from uss_sim.policies import StillPolicy
     from uss_sim.sim_robot import SimRobot
 
-    robot = SimRobot(views=3, image_size=128, max_steps=8)
+    robot = SimRobot(views=3, image_size=128, max_steps=8, segment_views=True)
     try:
         collect(robot, StillPolicy(), tmp_path / "dagger", "dt", [21], ("text",), progress=False)
     finally:

@@ -359,11 +359,11 @@ def test_position_loss_trains_a_head_on_the_view_states_that_is_not_exported() -
     assert build().target_position_head is None  # lambda_pos 0: nothing extra
 
 
-def test_token_loss_trains_a_head_that_is_not_exported() -> None:
+def test_token_loss_trains_the_served_target_head() -> None:
     cfg = SMALL
     model = build(cfg, Objective(lambda_token=1.0))
-    assert model.target_token_head is not None
-    assert not any(name.startswith("target_token_head") for name, _ in model.inference_named_parameters())
+    head = model.representation.target
+    assert any(name.startswith("representation.target.") for name, _ in model.inference_named_parameters())
     batch = make_batch(cfg)
     b, t, v = batch["images"].shape[:3]
     with pytest.raises(ValueError, match="target_tokens: required"):
@@ -373,8 +373,7 @@ def test_token_loss_trains_a_head_that_is_not_exported() -> None:
     terms = window_loss(model, dict(batch, target_tokens=cover))
     assert terms.token.item() > 0
     terms.total.backward()
-    assert model.target_token_head.weight.grad.abs().sum() > 0
+    assert head.logit.weight.grad.abs().sum() > 0
     assert model.representation.fusion.blocks[-1].write.norm_q.weight.grad.abs().sum() > 0  # Z_f learns from it
     with pytest.raises(ValueError, match="target_tokens"):
         window_loss(model, dict(batch, target_tokens=cover[..., :3]))
-    assert build().target_token_head is None  # lambda_token 0: the paper's model, nothing extra

@@ -52,7 +52,7 @@ class LocalServer:
 
     def __enter__(self) -> LocalServer:
         self.log.parent.mkdir(parents=True, exist_ok=True)
-        command = [sys.executable, "-m", "uss_serve.cli", "--model", str(self.model), "--port", str(self.port)]
+        command = [sys.executable, "-P", "-m", "uss_serve.cli", "--model", str(self.model), "--port", str(self.port)]
         command += ["--threads", str(self.threads), *self.args]
         with self.log.open("w") as out:
             self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=os.environ.copy())

@@ -174,7 +174,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     jpeg = JpegEncoder(args.jpeg_quality) if args.jpeg else None
     frames = encode_sets(synthetic_frames(views, size), jpeg)  # the baseline process makes the same ones
 
-    started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     host = machine()
     print(
         f"uss-bench: machine {host.get('cpu')}, {host.get('cores_usable', host.get('cores'))} usable cores, "

@@ -50,7 +50,7 @@ class InProcessBaseline:
                 "server's Rust kernels on its model: install uss-serve beside uss-client, or run uss-bench where "
                 "the server is installed)"
             )
-        cmd = [sys.executable, "-m", SERVER_MODULE, "--served-model", json.dumps(server_model)]
+        cmd = [sys.executable, "-P", "-m", SERVER_MODULE, "--served-model", json.dumps(server_model)]
         cmd += ["--views", str(views), "--size", f"{size[0]}x{size[1]}"]
         if jpeg_quality is not None:
             cmd += ["--jpeg", "--jpeg-quality", str(jpeg_quality)]

@@ -136,7 +136,7 @@ class BlockingSession:
             self._thread.start()
         try:
             return asyncio.run_coroutine_threadsafe(coroutine, self._loop).result()
-        except asyncio.TimeoutError:  # the builtin TimeoutError from Python 3.11 on; asyncio's own before
+        except TimeoutError:  # the builtin TimeoutError from Python 3.11 on; asyncio's own before
             raise TimeoutError(f"no {waiting_for} from {self.url} within {timeout:g} s") from None
 
 

@@ -198,7 +198,7 @@ class SessionClient:
         started = time.perf_counter()
         try:
             reply = await self._request(P.step_message(frames, timestamp, seq, self.epoch))
-        except asyncio.TimeoutError:
+        except TimeoutError:
             return StepOutcome("timeout", seq=seq, note=f"no reply within {self.reply_timeout:g} s")
         except LinkLost as exc:
             if not self.reconnect:
@@ -228,7 +228,7 @@ class SessionClient:
         try:
             if self.session_id is not None:
                 await self._request(P.close_message(), timeout=min(self.reply_timeout, 2.0))
-        except (asyncio.TimeoutError, LinkLost, OSError):
+        except (TimeoutError, LinkLost, OSError):
             pass
         finally:
             self._ws = None
@@ -250,7 +250,7 @@ class SessionClient:
 
         try:
             return await asyncio.wait_for(exchange(), timeout or self.reply_timeout)
-        except (asyncio.TimeoutError, LinkLost):
+        except (TimeoutError, LinkLost):
             raise
         except Exception as exc:  # websockets raises ConnectionClosed and OSError subclasses on send
             raise LinkLost(f"{type(exc).__name__}: {exc}") from None

@@ -61,7 +61,7 @@ class Recorder:
         self.write(
             "header",
             format=1,
-            created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            created=datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
             client=client_version(),
             metadata=metadata,
             encoding=encoding,

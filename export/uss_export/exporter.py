@@ -144,7 +144,7 @@ def metadata(cfg: mc.USSConfig, paths: dict[str, Path], provenance: dict, fp16: 
         "provenance": {
             **provenance,
             "fp16": fp16,
-            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
             "torch": torch.__version__,
             "exporter": f"uss-export {FORMAT_VERSION}",
             "git_commit": _git_commit(),

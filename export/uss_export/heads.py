@@ -50,26 +50,29 @@ class ViewDecoder(nn.Module):
 
 
 class TargetHead(nn.Module):
-    """Per-token target logits on the target-conditioned tokens Z_f, and a presence logit per view read off them.
+    """Per-token target logits on the target-conditioned tokens Z_f, and (cfg.presence_from_tokens) a presence
+    logit per view read off them.
 
-    z_fused [n, p, c] -> (logits [n, p], presence [n]). The logits are trained by the token loss to mark the
-    prompted target's tokens (never a distractor's); the presence is the most target-like token's logit, scaled
-    and shifted by two learned numbers. With cfg.presence_from_tokens the model reports that presence instead
-    of the presence query's: the same weights judge every view, so no view can learn "never" from how rarely
-    the teacher's data shows the target there (docs/ARCHITECTURE.md, "Presence").
+    z_fused [n, p, c] -> logits [n, p]; presence(logits) -> [n]. The logits are trained by the token loss to mark
+    the prompted target's tokens (never a distractor's); the presence is the most target-like token's logit,
+    scaled and shifted by two learned numbers. With cfg.presence_from_tokens the model reports that presence
+    instead of the presence query's: the same weights judge every view, so no view can learn "never" from how
+    rarely the teacher's data shows the target there (docs/ARCHITECTURE.md, "Presence").
     """
 
     def __init__(self, cfg: USSConfig):
         super().__init__()
         self.logit = nn.Linear(cfg.dim, 1)
-        self.presence_scale = nn.Parameter(torch.ones(()))
-        self.presence_shift = nn.Parameter(torch.zeros(()))
         self.gives_presence = cfg.presence_from_tokens
+        if self.gives_presence:  # only then are they in the graph
+            self.presence_scale = nn.Parameter(torch.ones(()))
+            self.presence_shift = nn.Parameter(torch.zeros(()))
 
-    def forward(self, z_fused: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        logits = self.logit(z_fused)[..., 0]  # [n, p]
-        presence = self.presence_scale * logits.max(dim=-1).values + self.presence_shift  # [n]
-        return logits, presence
+    def forward(self, z_fused: torch.Tensor) -> torch.Tensor:
+        return self.logit(z_fused)[..., 0]  # [n, p]
+
+    def presence(self, logits: torch.Tensor) -> torch.Tensor:
+        return self.presence_scale * logits.max(dim=-1).values + self.presence_shift  # [n]
 
 
 class WaypointDecoder(nn.Module):

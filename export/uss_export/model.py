@@ -113,8 +113,8 @@ class Representation(nn.Module):
         queries, z_fused = self.fusion(z, prompt_tokens, prompt_mask)  # [n, q, c], [n, p, c]
         key_pos = self.petr(intrinsics, poses, geometry_valid).to(z_fused.dtype)  # [n, p, c]
         state, query_presence = self.decoder(queries, z_fused, key_pos)
-        target_logits, token_presence = self.target(z_fused)  # [n, p], [n]
-        presence = token_presence if self.target.gives_presence else query_presence
+        target_logits = self.target(z_fused)  # [n, p]
+        presence = self.target.presence(target_logits) if self.target.gives_presence else query_presence
         return ViewOutput(state, presence, target_logits)
 
 

@@ -192,7 +192,9 @@ def _weights_cache() -> Path:
 
 
 def _run_module(module: str, args: list[str]) -> None:
-    result = subprocess.run([sys.executable, "-m", module, *args])
+    # -P: the working directory stays off sys.path, so that run from a checkout the installed packages are
+    # imported, not the source folders beside them (uss_serve/ there has no built Rust extension).
+    result = subprocess.run([sys.executable, "-P", "-m", module, *args])
     if result.returncode != 0:
         raise RuntimeError(f"{module} {' '.join(args)} failed with exit status {result.returncode}")
 
@@ -201,7 +203,7 @@ def _run_modules_two_at_a_time(module: str, jobs: list[list[str]]) -> None:
     """The first job in the background, the others one after another beside it (two processes at most)."""
     if not jobs:
         return
-    first = subprocess.Popen([sys.executable, "-m", module, *jobs[0]])
+    first = subprocess.Popen([sys.executable, "-P", "-m", module, *jobs[0]])
     try:
         for args in jobs[1:]:
             _run_module(module, args)
