@@ -1,4 +1,5 @@
-"""The benchmarks of benchmarks/bench_core.py as tests, off by default: `pytest -m bench tests/test_core_bench.py`.
+"""The benchmarks of benchmarks/bench_core.py as tests, off by default:
+`pytest -m bench tests/core/test_hot_path_bench.py`.
 
 Each benchmark first checks that uss_serve.core and its baselines agree (so a test fails on a wrong
 result); the timings and speed-ups are printed, never asserted (no timing thresholds in tests).
@@ -12,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-BENCH_FILE = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_core.py"
+BENCH_FILE = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_core.py"
 NAMES = ["resize", "jpeg", "roi_align", "bank"]  # bench_core.BENCHMARKS, checked below
 
 

@@ -1,4 +1,4 @@
-"""Server benchmarks (off by default: `pytest -m bench -s tests/test_server_bench.py`).
+"""Server benchmarks (off by default: `pytest -m bench -s tests/server/test_step_latency_bench.py`).
 
 Prints figures; asserts only that every step came back as a result. Numbers depend on the machine: compare
 the ratios of one run (batched vs not), never against a fixed threshold."""
