@@ -366,6 +366,21 @@ def assert_result_matches(got: dict, want: dict) -> None:
     assert set(got["server_timing"]) >= set(P.TIMING_FIELDS)
 
 
+# --- metrics ---------------------------------------------------------------------------------------------------
+
+
+def metric_sample(text: str, name: str, labels: str = "") -> float:
+    """The value of one sample in Prometheus text (labels: the exact inside of {...}, or a prefix of it)."""
+    for line in text.splitlines():
+        if line.startswith("#"):
+            continue
+        head, _, value = line.rpartition(" ")
+        if head == name or (head.startswith(name + "{") and labels in head):
+            if not labels or labels in head:
+                return float(value)
+    raise AssertionError(f"no sample {name}{{{labels}}} in the metrics")
+
+
 # --- clients -------------------------------------------------------------------------------------------------
 
 

@@ -1,16 +1,12 @@
 """Every malformed or out-of-range input gets a structured {code, message} that says what was expected, over
-WebSocket (the connection stays open) and HTTP (4xx); no traceback or server path reaches a client; auth."""
+WebSocket (the connection stays open) and HTTP (4xx); no traceback or server path reaches a client; the
+session limit answers too_many_sessions."""
 
 import io
-import os
-import shutil
-import subprocess
-import sys
 
 import httpx
 import msgpack
 import numpy as np
-import onnxruntime as ort
 import pytest
 import simplejpeg
 from PIL import Image
@@ -233,44 +229,6 @@ def test_too_many_sessions(views):
         assert (status, reply["code"]) == (429, "too_many_sessions")
 
 
-def test_token_auth():
-    token = "s3cret-token"
-    with ServerProcess("--token", token) as srv, httpx.Client(base_url=srv.http, timeout=60) as client:
-        assert "bearer token required" in srv.ready_line
-        for path in (P.HTTP_MODEL, "/v2/health/ready", "/metrics", "/docs"):
-            r = client.get(path)
-            assert r.status_code == 401 and r.json()["code"] == "unauthorized", path
-            r = client.get(path, headers={"authorization": "Bearer wrong"})
-            assert r.status_code == 401, path
-            assert client.get(path, headers={"authorization": f"Bearer {token}"}).status_code == 200, path
-
-        ws = WsClient(srv, read_metadata=False)
-        reply = ws.recv()
-        assert reply["type"] == P.ERROR and reply["code"] == "unauthorized"
-        with pytest.raises(Exception, match="1008"):
-            ws.recv(timeout=10)
-        with WsClient(srv, token=token) as ok:
-            assert ok.metadata["type"] == P.METADATA and ok.metadata["auth"] is True
-
-
-def test_token_from_the_environment_is_enforced_and_never_printed():
-    token = "env-token-1234"
-    assert (
-        token
-        not in subprocess.run(
-            [*_cmd(), "--help"],
-            capture_output=True,
-            text=True,
-            timeout=120,
-            env={**os.environ, "USS_SERVE_TOKEN": token},
-        ).stdout
-    )
-    with ServerProcess(env={"USS_SERVE_TOKEN": token}) as srv, httpx.Client(base_url=srv.http, timeout=60) as client:
-        assert token not in "\n".join(srv.lines)
-        assert client.get(P.HTTP_MODEL).status_code == 401
-        assert client.get(P.HTTP_MODEL, headers={"authorization": f"Bearer {token}"}).status_code == 200
-
-
 def test_codec_errors_reach_the_client_readably(server):
     """A float64 frame is refused with the dtype named, not re-quantised."""
     frame = codec.unpackb(codec.packb({"f": np.zeros((4, 4, 3))}))["f"]
@@ -281,53 +239,3 @@ def test_codec_errors_reach_the_client_readably(server):
             "bad_dtype",
             "float64",
         )
-
-
-def _cmd() -> list[str]:
-    exe = shutil.which("uss-serve")
-    return [exe] if exe else [sys.executable, "-m", "uss_serve.cli"]
-
-
-def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([*_cmd(), *args], capture_output=True, text=True, timeout=120)
-
-
-def test_cli_help_explains_every_flag():
-    done = _cli("--help")
-    assert done.returncode == 0
-    for flag in (
-        "--model",
-        "--host",
-        "--port",
-        "--device",
-        "--threads",
-        "--max-sessions",
-        "--session-idle-timeout",
-        "--token",
-        "--ssl-certfile",
-        "--ssl-keyfile",
-        "--max-payload-bytes",
-        "--batch-max",
-        "--max-forward",
-        "--max-backward",
-        "--max-lateral",
-        "--max-yaw-rate",
-        "--max-linear-accel",
-        "--max-yaw-accel",
-    ):
-        assert flag in done.stdout, flag
-
-
-def test_cli_refuses_what_it_cannot_serve(tmp_path):
-    done = _cli("--model", str(tmp_path / "missing.onnx"))
-    assert done.returncode == 2 and "no file at" in done.stderr
-    (tmp_path / "junk.onnx").write_bytes(b"not onnx")
-    done = _cli("--model", str(tmp_path / "junk.onnx"))
-    assert done.returncode == 2 and "cannot load" in done.stderr
-    done = _cli("--max-sessions", "0")
-    assert done.returncode == 2 and "max_sessions must be >= 1" in done.stderr
-    done = _cli("--ssl-certfile", "cert.pem")
-    assert done.returncode == 2 and "together" in done.stderr
-    if "CUDAExecutionProvider" not in ort.get_available_providers():
-        done = _cli("--model", str(model_file()), "--device", "cuda")
-        assert done.returncode == 2 and "no CUDAExecutionProvider" in done.stderr and "--device cpu" in done.stderr

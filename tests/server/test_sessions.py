@@ -1,5 +1,5 @@
 """Session semantics against a real `uss-serve` process: resume after a dropped connection, stale epochs,
-latest-frame-wins, isolation of concurrent sessions, idle expiry, health, readiness and metrics."""
+latest-frame-wins, isolation of concurrent sessions (alone and batched), idle expiry."""
 
 import threading
 import time
@@ -13,9 +13,9 @@ from server_harness import (
     assert_result_matches,
     http_post,
     make_frames,
+    metric_sample,
     model_config,
     model_file,
-    model_metadata,
 )
 from uss_client import protocol as P
 
@@ -126,7 +126,7 @@ def test_latest_frame_wins(server, views):
     for s in sorted(stepped):  # the memory holds exactly the frames that were stepped
         assert_result_matches(by_seq[s], ref.step(_frames(views, 10 + s), 0.1 * s))
     metrics = httpx.get(server.http + "/metrics").text
-    assert _metric(metrics, "uss_frames_dropped_total") >= len(dropped)
+    assert metric_sample(metrics, "uss_frames_dropped_total") >= len(dropped)
 
 
 def _run_robots(server: ServerProcess, views: int) -> None:
@@ -190,7 +190,9 @@ def test_batched_steps_match_reference(views):
         for ws in clients:
             ws.close()
         text = httpx.get(srv.http + "/metrics").text
-    assert _metric(text, "uss_batch_size_sum") > _metric(text, "uss_batch_size_count")  # some calls held > 1
+    assert metric_sample(text, "uss_batch_size_sum") > metric_sample(
+        text, "uss_batch_size_count"
+    )  # some calls held > 1
 
 
 def test_one_session_cannot_reach_another(server, views):
@@ -205,32 +207,6 @@ def test_one_session_cannot_reach_another(server, views):
         assert (status, ok) == (200, {"type": "reset", "epoch": 1})
 
 
-def test_health_ready_and_metrics(server, views):
-    with httpx.Client(base_url=server.http, timeout=60) as client:
-        assert client.get("/v2/health/live").json() == {"live": True}
-        assert client.get("/v2/health/ready").json() == {"ready": True}
-        paths = client.get("/openapi.json").json()["paths"]  # the HTTP part of the protocol, documented
-        assert {P.HTTP_SESSIONS, P.HTTP_SESSIONS + "/{session_id}/step", P.HTTP_MODEL} <= set(paths)
-        meta = client.get(P.HTTP_MODEL).json()
-        assert meta["views"] == views and meta["protocol_version"] == P.PROTOCOL_VERSION
-        # The model file's own provenance decides what the server reports (the embedded default is trained).
-        untrained = not model_metadata(model_file())["provenance"].get("trained", False)
-        assert meta["model"]["untrained"] is untrained and set(meta["prompt_types"]) == set(P.PROMPT_TYPES)
-        assert not [v for v in _strings(meta["model"]["provenance"]) if v.startswith(("/", "~"))]  # no paths
-        with WsClient(server) as ws:
-            _start(ws, views)
-            ws.request(P.step_message(_frames(views, 1), 0.1, 1, 5))  # an error, to be counted
-            text = client.get("/metrics").text
-    for phase in ("queue", "decode", "preprocess", "inference", "postprocess", "total"):
-        assert _metric(text, "uss_step_phase_seconds_count", f'phase="{phase}"') >= 1
-    assert _metric(text, "uss_errors_total", 'code="bad_field"') >= 1
-    assert _metric(text, "uss_requests_total", 'transport="ws",type="step"') >= 1
-    assert _metric(text, "uss_sessions") >= 1 and _metric(text, "uss_ready") == 1
-    assert "uss_queue_depth" in text
-    assert ("UNTRAINED" in server.ready_line) is untrained and "loopback only" in server.ready_line
-    assert untrained or "trained weights from" in server.ready_line
-
-
 def test_idle_sessions_expire(views):
     with ServerProcess("--session-idle-timeout", "0.5") as srv, WsClient(srv) as ws:
         start = _start(ws, views)
@@ -239,70 +215,4 @@ def test_idle_sessions_expire(views):
         assert err["type"] == P.ERROR and err["code"] == "session_expired"
         with WsClient(srv) as again:
             assert again.request(P.resume_message(start["session_id"], start["secret"]))["code"] == "session_expired"
-        assert _metric(httpx.get(srv.http + "/metrics").text, "uss_sessions_expired_total") == 1
-
-
-def test_ready_only_after_warm_up():
-    """In-process: while warm-up has not finished, readiness is 503 and sessions are refused as not_ready."""
-    from fastapi.testclient import TestClient
-
-    from uss_serve.app import create_app
-    from uss_serve.engine import Engine
-    from uss_serve.settings import Settings
-
-    engine = Engine(model_file(), threads=1)
-    release = threading.Event()
-    real_warm_up = engine.warm_up
-    engine.warm_up = lambda: (release.wait(30), real_warm_up())[1]
-    with TestClient(create_app(Settings(model=model_file()), engine)) as client:
-        assert client.get("/v2/health/live").status_code == 200
-        r = client.get("/v2/health/ready")
-        assert r.status_code == 503 and r.json()["code"] == "not_ready"
-        r = client.post(P.HTTP_SESSIONS, json={})
-        assert r.status_code == 503 and r.json()["code"] == "not_ready"
-        release.set()
-        for _ in range(100):
-            if client.get("/v2/health/ready").status_code == 200:
-                break
-            time.sleep(0.05)
-        assert client.get("/v2/health/ready").json() == {"ready": True}
-
-
-def _metric(text: str, name: str, labels: str = "") -> float:
-    """The value of one sample in Prometheus text (labels: the exact inside of {...}, or a prefix of it)."""
-    for line in text.splitlines():
-        if line.startswith("#"):
-            continue
-        head, _, value = line.rpartition(" ")
-        if head == name or (head.startswith(name + "{") and labels in head):
-            if not labels or labels in head:
-                return float(value)
-    raise AssertionError(f"no sample {name}{{{labels}}} in the metrics")
-
-
-def _strings(value):
-    """Every string inside a JSON value."""
-    if isinstance(value, dict):
-        return [s for v in value.values() for s in _strings(v)]
-    if isinstance(value, list):
-        return [s for v in value for s in _strings(v)]
-    return [value] if isinstance(value, str) else []
-
-
-def test_provenance_for_clients_keeps_file_names_only():
-    from uss_serve.model_metadata import public_provenance
-
-    got = public_provenance(
-        {
-            "source": "/home/me/runs/uss.pt",
-            "recipe": {"data": ["/work/runs/data", "C:\\runs\\dagger"]},
-            "evaluation": {"how": "SR/TR/CR through uss-serve", "lineage": ["~/p1/uss.pt"]},
-            "seed": 0,
-        }
-    )
-    assert got == {
-        "source": "uss.pt",
-        "recipe": {"data": ["data", "dagger"]},
-        "evaluation": {"how": "SR/TR/CR through uss-serve", "lineage": ["uss.pt"]},
-        "seed": 0,
-    }
+        assert metric_sample(httpx.get(srv.http + "/metrics").text, "uss_sessions_expired_total") == 1
