@@ -1,4 +1,5 @@
-"""Shared pytest setup: benchmark tests run only when asked for with `-m bench`; torch runs on one thread."""
+"""Shared pytest setup: benchmark tests run only when asked for with `-m bench`; torch runs on one thread; one
+`uss-serve` process serves every test that needs a plain server."""
 
 import importlib.util
 import os
@@ -40,3 +41,15 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="session")
+def server():
+    """One `uss-serve` on the test model (server_harness.model_file()) with the default flags and --threads 1 (so
+    replies are reproducible to the bit), shared by the client, server and sim tests that need a plain server;
+    modules that need other flags define their own `server`, and tests that stop or kill a server start their
+    own. --max-sessions is raised from 16 since the sessions of many modules end only at the idle timeout."""
+    from server_harness import ServerProcess
+
+    with ServerProcess("--max-sessions", "256") as srv:
+        yield srv

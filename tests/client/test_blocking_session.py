@@ -15,12 +15,6 @@ BOX = (40, 20, 120, 110)  # pixels of make_frames' 160x120 frames
 
 
 @pytest.fixture(scope="module")
-def server():
-    with ServerProcess() as srv:
-        yield srv
-
-
-@pytest.fixture(scope="module")
 def views():
     return model_config(model_file()).views
 

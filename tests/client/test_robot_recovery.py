@@ -88,12 +88,6 @@ class Relay:
 
 
 @pytest.fixture(scope="module")
-def server():
-    with ServerProcess() as srv:
-        yield srv
-
-
-@pytest.fixture(scope="module")
 def image_args(tmp_path_factory):
     """One folder of 20 PNG frames per view (looped by the runs)."""
     root = tmp_path_factory.mktemp("frames")

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 from PIL import Image
-from server_harness import ServerProcess, model_config, model_file
+from server_harness import model_config, model_file
 from uss_client import protocol as P
 from uss_client.controllers import CommandLimits
 from uss_client.recording import read_records
@@ -21,12 +21,6 @@ from uss_client.robot import main
 HW = (120, 160)  # frame (H, W) pixels
 STEPS = 4  # steps after the start
 BOX = (40, 20, 110, 100)  # x1, y1, x2, y2 pixels
-
-
-@pytest.fixture(scope="module")
-def server():
-    with ServerProcess() as srv:  # --threads 1: replies are reproducible to the bit
-        yield srv
 
 
 @pytest.fixture(scope="module")

@@ -6,16 +6,10 @@ the benchmark. (Figures are checked for form, never for speed.)"""
 import json
 
 import pytest
-from server_harness import ServerProcess, model_file
+from server_harness import model_file
 from uss_client import protocol as P
 from uss_client.bench import main
 from uss_client.bench_baseline import BaselineUnavailable, InProcessBaseline
-
-
-@pytest.fixture(scope="module")
-def server():
-    with ServerProcess() as srv:
-        yield srv
 
 
 def test_short_run_gives_all_prompt_types_over_both_transports(server, tmp_path, capsys):

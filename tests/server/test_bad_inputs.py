@@ -20,6 +20,7 @@ LIMIT = 400_000  # --max-payload-bytes of the server under test
 
 @pytest.fixture(scope="module")
 def server():
+    """Not the shared server (conftest.py): this one has a small --max-payload-bytes."""
     with ServerProcess("--max-payload-bytes", str(LIMIT)) as srv:
         yield srv
 

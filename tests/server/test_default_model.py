@@ -8,7 +8,8 @@ far less (figures: README, "Training")."""
 
 import json
 
-from server_harness import ServerProcess, model_metadata
+import pytest
+from server_harness import ServerProcess, model_file, model_metadata
 from uss_sim.eval_cli import main
 
 from uss_serve.settings import DEFAULT_MODEL
@@ -39,9 +40,19 @@ def _tracking_rate(tmp_path, name: str, *policy: str) -> float:
     return episode["following_steps"] / episode["steps"]
 
 
-def test_the_embedded_default_is_trained_and_follows(tmp_path):
+@pytest.fixture
+def default_server(request):
+    """The shared server (conftest.py) where the test model is the embedded default, else a server of its own."""
+    if model_file().resolve() == DEFAULT_MODEL.resolve():
+        yield request.getfixturevalue("server")
+    else:
+        with ServerProcess(model=DEFAULT_MODEL) as server:
+            yield server
+
+
+def test_the_embedded_default_is_trained_and_follows(tmp_path, default_server):
     assert model_metadata(DEFAULT_MODEL)["provenance"].get("trained") is True, "the embedded default must be trained"
     still = _tracking_rate(tmp_path, "still", "--policy", "still")
-    with ServerProcess(model=DEFAULT_MODEL) as server:
-        served = _tracking_rate(tmp_path, "served", "--server", f"ws://{server.host}:{server.port}")
+    server = default_server
+    served = _tracking_rate(tmp_path, "served", "--server", f"ws://{server.host}:{server.port}")
     assert served >= still + 0.3, (served, still)

@@ -7,7 +7,6 @@ import time
 import httpx
 import pytest
 from server_harness import (
-    ServerProcess,
     WsClient,
     make_frames,
     metric_sample,
@@ -18,12 +17,6 @@ from server_harness import (
 from uss_client import protocol as P
 
 HW = (96, 128)
-
-
-@pytest.fixture(scope="module")
-def server():
-    with ServerProcess() as srv:
-        yield srv
 
 
 @pytest.fixture(scope="module")

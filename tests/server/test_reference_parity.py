@@ -9,7 +9,6 @@ import pytest
 from PIL import Image
 from server_harness import (
     Reference,
-    ServerProcess,
     WsClient,
     assert_result_matches,
     box_mask,
@@ -24,12 +23,6 @@ from uss_serve.model_config import default_poses
 
 HW = (120, 160)  # frame (H, W) pixels; the model input is square, so the squash resize changes the aspect
 STEPS = 3
-
-
-@pytest.fixture(scope="module")
-def server():
-    with ServerProcess() as srv:
-        yield srv
 
 
 @pytest.fixture(scope="module")

@@ -23,12 +23,6 @@ HW = (96, 128)
 
 
 @pytest.fixture(scope="module")
-def server():
-    with ServerProcess() as srv:
-        yield srv
-
-
-@pytest.fixture(scope="module")
 def views():
     return model_config(model_file()).views
 

@@ -5,7 +5,6 @@ process on a free loopback port over the real protocol; and the degraded-teacher
 import json
 
 import pytest
-from server_harness import ServerProcess
 from uss_sim.diagnostics.cli import main as diagnose
 from uss_sim.eval_cli import main
 
@@ -166,27 +165,26 @@ def test_a_degraded_teacher_is_labelled_as_such_in_its_report(tmp_path):
     assert (tmp_path / "t_0.33.md").is_file()
 
 
-def test_closed_loop_through_a_real_server(tmp_path, capsys):
-    with ServerProcess() as server:
-        rc = main(
-            [
-                "--server",
-                f"ws://{server.host}:{server.port}",
-                "--split",
-                "dt",
-                "--prompt",
-                "point",
-                "--episodes",
-                "1",
-                "--max-steps",
-                "6",
-                "--table",
-                str(tmp_path / "srv"),
-                "--video",
-                str(tmp_path / "srv.mp4"),
-                "--no-progress",
-            ]
-        )
+def test_closed_loop_through_a_real_server(server, tmp_path, capsys):
+    rc = main(
+        [
+            "--server",
+            f"ws://{server.host}:{server.port}",
+            "--split",
+            "dt",
+            "--prompt",
+            "point",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "6",
+            "--table",
+            str(tmp_path / "srv"),
+            "--video",
+            str(tmp_path / "srv.mp4"),
+            "--no-progress",
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     report = json.loads((tmp_path / "srv.json").read_text())
     assert report["policy"] == "server" and report["episodes"][0]["steps"] >= 1
