@@ -1,6 +1,7 @@
 """`uss-train --recipe`: the whole recipe from nothing at the debug recipe's sizes, as a user runs it (a real
 process, the simulator in its own processes, a real uss-serve for the DAgger round), resumed without redoing
-a stage, and recipes as data: listed, shown with overrides, refused with the field named."""
+a stage, and recipes as data: listed, shown with overrides, refused with the field named (these argument
+checks call the CLI's main() in-process)."""
 
 from __future__ import annotations
 
@@ -16,6 +17,24 @@ from uss_serve.engine import Engine
 def uss_train(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
     command = [sys.executable, "-m", "uss_export.train_cli", *args]
     return subprocess.run(command, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture
+def uss_train_main(capsys):
+    """`uss-train ARGS` as `main(ARGS)` in the test process, for the checks of its arguments: the same parser and
+    checks without a Python process (and a torch import) per call. Returns a CompletedProcess."""
+    from uss_export.train_cli import main
+
+    def run(*args: str) -> subprocess.CompletedProcess:
+        capsys.readouterr()
+        try:
+            code = main(list(args))
+        except SystemExit as exc:  # argparse's refusals exit with 2
+            code = exc.code
+        out = capsys.readouterr()
+        return subprocess.CompletedProcess(["uss-train", *args], code, out.out, out.err)
+
+    return run
 
 
 @pytest.fixture(scope="module")
@@ -40,19 +59,19 @@ def test_every_stage_runs_and_the_model_serves(run):
     assert provenance["identity"]["stage"] == "final" and provenance["init"] == "uss.pt"
 
 
-def test_a_rerun_skips_the_stages_done_and_another_recipe_is_refused(run):
+def test_a_rerun_skips_the_stages_done_and_another_recipe_is_refused(run, uss_train_main):
     out, _ = run
     again = uss_train("--recipe", "debug", "--out", str(out), "--no-progress")
     assert again.returncode == 0, again.stderr[-2000:]
     assert again.stderr.count("done before, skipped") == 6
-    other = uss_train("--recipe", "debug", "--out", str(out), "--set", "base.steps=4", "--no-progress")
+    other = uss_train_main("--recipe", "debug", "--out", str(out), "--set", "base.steps=4", "--no-progress")
     assert other.returncode == 2 and "holds a run of another recipe" in other.stderr
 
 
-def test_recipes_are_listed_shown_and_checked():
-    listed = uss_train("--list")
+def test_recipes_are_listed_shown_and_checked(uss_train_main):
+    listed = uss_train_main("--list")
     assert listed.returncode == 0 and "tiny-sim" in listed.stdout and "debug" in listed.stdout
-    shown = uss_train("--show", "--set", "base.steps=1000", "--set", "objective.lambda_wm=0")
+    shown = uss_train_main("--show", "--set", "base.steps=1000", "--set", "objective.lambda_wm=0")
     recipe = json.loads(shown.stdout)
     assert recipe["name"] == "tiny-sim" and recipe["base"]["steps"] == 1000 and recipe["objective"]["lambda_wm"] == 0
     for args, message in (
@@ -65,5 +84,5 @@ def test_recipes_are_listed_shown_and_checked():
         (["--set", "base.context_frames=9"], "base.context_frames must be in 0..4 (the memory)"),
         ([], "--out: the run folder is required"),
     ):
-        result = uss_train(*args)
+        result = uss_train_main(*args)
         assert result.returncode == 2 and message in result.stderr, (args, result.stderr)

@@ -1,11 +1,6 @@
 """Bearer-token auth: `--token` and $USS_SERVE_TOKEN guard every HTTP route and the WebSocket, and the token
 from the environment is never printed."""
 
-import os
-import shutil
-import subprocess
-import sys
-
 import httpx
 import pytest
 from server_harness import ServerProcess, WsClient
@@ -32,24 +27,13 @@ def test_token_auth():
             assert ok.metadata["type"] == P.METADATA and ok.metadata["auth"] is True
 
 
-def test_token_from_the_environment_is_enforced_and_never_printed():
+def test_token_from_the_environment_is_enforced_and_never_printed(uss_serve_cli, monkeypatch):
     token = "env-token-1234"
-    assert (
-        token
-        not in subprocess.run(
-            [*_cmd(), "--help"],
-            capture_output=True,
-            text=True,
-            timeout=120,
-            env={**os.environ, "USS_SERVE_TOKEN": token},
-        ).stdout
-    )
+    with monkeypatch.context() as env:
+        env.setenv("USS_SERVE_TOKEN", token)
+        helped = uss_serve_cli("--help")
+    assert helped.returncode == 0 and "USS_SERVE_TOKEN" in helped.stdout and token not in helped.stdout
     with ServerProcess(env={"USS_SERVE_TOKEN": token}) as srv, httpx.Client(base_url=srv.http, timeout=60) as client:
         assert token not in "\n".join(srv.lines)
         assert client.get(P.HTTP_MODEL).status_code == 401
         assert client.get(P.HTTP_MODEL, headers={"authorization": f"Bearer {token}"}).status_code == 200
-
-
-def _cmd() -> list[str]:
-    exe = shutil.which("uss-serve")
-    return [exe] if exe else [sys.executable, "-m", "uss_serve.cli"]
