@@ -1,7 +1,7 @@
 """`uss-train --recipe`: the whole recipe from nothing at the debug recipe's sizes, as a user runs it (a real
 process, the simulator in its own processes, a real uss-serve for the DAgger round), resumed without redoing
-a stage, and recipes as data: listed, shown with overrides, refused with the field named (these argument
-checks call the CLI's main() in-process)."""
+a stage, and recipes as data: listed, shown with overrides, refused with the field named (the rerun and
+these checks call the CLI's main() in-process)."""
 
 from __future__ import annotations
 
@@ -21,8 +21,8 @@ def uss_train(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
 
 @pytest.fixture
 def uss_train_main(capsys):
-    """`uss-train ARGS` as `main(ARGS)` in the test process, for the checks of its arguments: the same parser and
-    checks without a Python process (and a torch import) per call. Returns a CompletedProcess."""
+    """`uss-train ARGS` as `main(ARGS)` in the test process, for a rerun and the checks of its arguments: the same
+    code without a Python process (and a torch import) per call. Returns a CompletedProcess."""
     from uss_export.train_cli import main
 
     def run(*args: str) -> subprocess.CompletedProcess:
@@ -61,7 +61,7 @@ def test_every_stage_runs_and_the_model_serves(run):
 
 def test_a_rerun_skips_the_stages_done_and_another_recipe_is_refused(run, uss_train_main):
     out, _ = run
-    again = uss_train("--recipe", "debug", "--out", str(out), "--no-progress")
+    again = uss_train_main("--recipe", "debug", "--out", str(out), "--no-progress")  # finds every stage on disk
     assert again.returncode == 0, again.stderr[-2000:]
     assert again.stderr.count("done before, skipped") == 6
     other = uss_train_main("--recipe", "debug", "--out", str(out), "--set", "base.steps=4", "--no-progress")
