@@ -358,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
     # Ctrl-C and `kill` both raise KeyboardInterrupt where the loop is. Left at Python's default, SIGINT would go
     # to asyncio.run's own handler instead, which only cancels the main task, and on Python 3.11 asyncio.wait_for
     # can swallow that cancellation when its awaitable finishes at the same moment, leaving the robot driving on
-    # (the likely cause of tests/test_client_robot.py::test_ctrl_c_stops_the_robot timing out in full CI runs
+    # (the likely cause of tests/client/test_robot_runs.py::test_ctrl_c_stops_the_robot timing out in full CI runs
     # while it never did alone).
     previous = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:

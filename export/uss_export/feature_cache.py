@@ -5,7 +5,7 @@ cost is the encoder pass over every frame of its windows: 6 windows of 9 frames 
 step, and the same frames come back in later steps. Their features never change, so each episode is encoded
 once, on first use, and kept as a float32 .npy beside the frame cache; a step then reads 9 frames' features
 (~1.3 MB) instead of running the tower. float32 and the encoder in eval mode: a step on cached features
-computes what a step on the images computes (tests/test_feature_cache.py), only faster.
+computes what a step on the images computes (tests/export/test_feature_cache.py), only faster.
 
 The file name carries a fingerprint of the encoder's weights and the input normalisation, so another encoder
 (another --vision-checkpoint, a fine-tuned tower) never reads these features.
