@@ -2,7 +2,7 @@
 
     python scripts/evaluation_metadata.py --model runs/eval/summary.json \
         --ablation "memory 0 at inference (same weights)=runs/eval_mem0/summary.json" \
-        --baselines-from uss_serve/models/uss-tiny.onnx --lineage "uss-train --recipe tiny-sim" --out ev.json
+        --baselines-from uss_serve/models/uss-tiny.onnx --lineage "uss-train --recipe tiny" --out ev.json
 
 --model and --ablation take `uss-eval-summary --out` JSON (scripts/evaluate_model.sh writes one). The
 baselines (teacher, CSRT, standing still) do not depend on the model, so they are carried over from a model

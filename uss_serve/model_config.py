@@ -220,11 +220,12 @@ class USSConfig:
 
 _PAPER = USSConfig(name="paper", vision=VisionConfig(), text=TextConfig())
 
-# Sized for >= 10 steps/s with 3 views on two CPU cores under ONNX Runtime, and CPU training.
-# Same structure as `paper`; point box scaled with the input (160 px of 512 -> 40 px of 128).
+# Sized for >= 25 steps/s with 3 views on two CPU cores under ONNX Runtime, and CPU training. The paper's
+# planner structure at a quarter of its width on a frozen ImageNet MobileNetV2 trunk (stride 16, 96 channels;
+# `uss_export.mobilenet`); point box scaled with the input (160 px of 512 -> 40 px of 128).
 _TINY = USSConfig(
     name="tiny",
-    vision=VisionConfig(image_size=128, patch_size=16, width=192, layers=6, heads=3),
+    vision=VisionConfig(kind="mobilenet-v2", image_size=128, patch_size=16, width=96, layers=14, heads=1),
     text=TextConfig(width=64, layers=4, heads=4, output_dim=64),
     dim=128,
     prompt_dim=128,
@@ -236,23 +237,17 @@ _TINY = USSConfig(
     wm_heads=4,
     wm_ffn=256,
     depth_bins=16,
-    # The two shape choices of the trained default (docs/ARCHITECTURE.md, "Training at small scale"): a
-    # 4-frame memory (0.4 s at 10 Hz) and the PETR code on the fused tokens.
+    # The shape choices of the trained default (docs/ARCHITECTURE.md, "Training at small scale"): a 4-frame
+    # memory (0.4 s at 10 Hz), the PETR code on the fused tokens, the presence read off the target head's
+    # tokens, and ImageNet's normalisation, as the trunk was trained.
     memory_length=4,
     petr_on_tokens=True,
-)
-
-# The tiny planner on an ImageNet MobileNetV2 trunk (frozen, stride 16, 96 channels), presence from its tokens.
-_TINY_MNV2 = dataclasses.replace(
-    _TINY,
-    name="tiny-mnv2",
-    vision=VisionConfig(kind="mobilenet-v2", image_size=128, patch_size=16, width=96, layers=14, heads=1),
-    image_mean=(0.485, 0.456, 0.406),  # ImageNet's, as the trunk was trained
-    image_std=(0.229, 0.224, 0.225),
     presence_from_tokens=True,
+    image_mean=(0.485, 0.456, 0.406),
+    image_std=(0.229, 0.224, 0.225),
 )
 
-CONFIGS: dict[str, USSConfig] = {c.name: c for c in (_PAPER, _TINY, _TINY_MNV2)}
+CONFIGS: dict[str, USSConfig] = {c.name: c for c in (_PAPER, _TINY)}
 
 
 def get_config(name: str) -> USSConfig:

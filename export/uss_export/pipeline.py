@@ -1,7 +1,7 @@
 """A recipe run from nothing into one folder: data -> encoder -> base -> DAgger round -> final -> export.
 
     OUT/data/          the teacher's episodes (uss-sim-data), one index per split
-    OUT/vision/        the image encoder's pretraining (PE checkpoint layout)
+    OUT/vision/        the image encoder's released weights (encoder.pt)
     OUT/base/uss.pt    the first imitation stage, and its export base/uss-tiny.onnx for the DAgger round
     OUT/dagger/        the base model's rollouts through a real uss-serve, labelled by the teacher
     OUT/final/uss.pt   the second stage, on the teacher's episodes and the rollouts
@@ -30,7 +30,6 @@ from uss_serve.model_config import get_config
 
 from .exporter import build_model, export_model
 from .mobilenet import LICENCE, mobilenet_v2_weights
-from .pretrain_vision import pretrain
 from .recipe import Recipe
 from .trainer import StageRun, train_stage
 
@@ -125,25 +124,15 @@ class Pipeline:
 
     def vision(self) -> None:
         """The image encoder's weights, OUT/vision/encoder.pt: the released ImageNet MobileNetV2 weights for a
-        MobileNetV2 trunk, else the recipe's pretraining in the simulator (none at 0 steps)."""
+        MobileNetV2 trunk. A PE-ViT config starts from the checkpoints named at export (`uss-export
+        --vision-ckpt`), not from this stage."""
+        if get_config(self.recipe.model).vision.kind != "mobilenet-v2":
+            return
         encoder = self.out / "vision" / "encoder.pt"
-        if get_config(self.recipe.model).vision.kind == "mobilenet-v2":
-            weights = mobilenet_v2_weights(_weights_cache())
-            encoder.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(weights, encoder)
-            print(f"uss-train: image encoder weights {weights.name} ({LICENCE})", file=sys.stderr)
-            return
-        if self.recipe.encoder_pretraining_steps == 0:
-            return
-        pretrain(
-            self.recipe.model,
-            [self.out / "data"],
-            encoder,
-            steps=self.recipe.encoder_pretraining_steps,
-            cache=self.cache,
-            threads=self.machine.threads,
-            progress=self.machine.progress,
-        )
+        weights = mobilenet_v2_weights(_weights_cache())
+        encoder.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(weights, encoder)
+        print(f"uss-train: image encoder weights {weights.name} ({LICENCE})", file=sys.stderr)
 
     def train(self, stage: str) -> None:
         encoder = self.out / "vision" / "encoder.pt"

@@ -1,7 +1,7 @@
 """Training recipes: how a model is trained, as data (frozen dataclasses in a registry looked up by name).
 
 A `Recipe` is everything `uss-train --recipe NAME` does from nothing: the teacher's episodes to record, the
-image encoder's pretraining, two imitation stages around one DAgger round, and the export. The model's shape
+image encoder's weights, two imitation stages around one DAgger round, and the export. The model's shape
 is the named model config (`uss_serve.model_config`); the recipe holds only how it is trained: the objective,
 the optimiser and the schedule of each stage. `override` changes single fields by dotted path, the way
 `uss-train --set base.steps=1000` does, with the field's own type.
@@ -93,13 +93,12 @@ class DaggerRound:
 
 @dataclass(frozen=True)
 class Recipe:
-    """A model trained from nothing: data -> encoder pretraining -> base stage -> DAgger round -> final stage."""
+    """A model trained from nothing: data -> encoder weights -> base stage -> DAgger round -> final stage."""
 
     name: str
     model: str  # model config name (uss_serve.model_config.CONFIGS)
     description: str
     episodes: Episodes = field(default_factory=Episodes)
-    encoder_pretraining_steps: int = 1000  # uss_export.pretrain_vision steps on the STT frames; 0 = none
     objective: Objective = field(default_factory=Objective)
     optimiser: Optimiser = field(default_factory=Optimiser)
     base: Stage = field(default_factory=lambda: Stage(steps=2200, lr=1e-3, warmup=50, seed=0))
@@ -111,41 +110,31 @@ class Recipe:
         return dataclasses.asdict(self)
 
 
-# The embedded default's recipe. Every departure from the paper's (docs/ARCHITECTURE.md, "Training at small
-# scale"): a frozen encoder pretrained on the simulator's frames, Xavier planner init, a 10x larger lr with the
-# backbone at the planner's, and the auxiliary token, attention and position terms.
-_TINY_SIM = Recipe(
-    name="tiny-sim",
+# The embedded default's recipe. Every departure from the paper's (docs/ARCHITECTURE.md, "Departures from the
+# paper's recipe"): a frozen ImageNet encoder, Xavier planner init, a 20x larger lr with the backbone at the
+# planner's, and the auxiliary token, attention and position terms.
+_TINY = Recipe(
+    name="tiny",
     model="tiny",
     description="the embedded default: the tiny config trained in the simulator on two CPU cores",
     objective=Objective(lambda_token=1.0, lambda_attn=0.5, lambda_pos=1.0),
     optimiser=Optimiser(backbone_lr_mult=1.0, trainable_vision_blocks=0, planner_init="xavier"),
 )
 
-# The tiny planner on the frozen ImageNet MobileNetV2 trunk (its released weights; no pretraining in the sim).
-_TINY_MNV2 = dataclasses.replace(
-    _TINY_SIM,
-    name="tiny-mnv2",
-    model="tiny-mnv2",
-    description="the tiny planner on a frozen ImageNet MobileNetV2 trunk, presence from its target head",
-    encoder_pretraining_steps=0,
-)
-
 # The same recipe at the smallest sizes that run every stage: for tests and a first try of the pipeline.
 _DEBUG = dataclasses.replace(
-    _TINY_SIM,
+    _TINY,
     name="debug",
-    description="tiny-sim at the smallest sizes that run every stage (tests, a first try of the pipeline)",
+    description="tiny at the smallest sizes that run every stage (tests, a first try of the pipeline)",
     episodes=Episodes(stt=1, dt=1, at=0, max_steps=8),
-    encoder_pretraining_steps=2,
     base=Stage(steps=3, lr=1e-3, warmup=1, seed=0, batch_size=2, loss_steps=2, context_frames=2),
     dagger=DaggerRound(stt=0, dt=1, at=0),
     final=Stage(steps=2, lr=3e-4, warmup=1, seed=1, batch_size=2, loss_steps=2, context_frames=2, dagger_weight=0.5),
     probe_windows=2,
 )
 
-RECIPES: dict[str, Recipe] = {r.name: r for r in (_TINY_SIM, _TINY_MNV2, _DEBUG)}
-DEFAULT_RECIPE = "tiny-sim"
+RECIPES: dict[str, Recipe] = {r.name: r for r in (_TINY, _DEBUG)}
+DEFAULT_RECIPE = "tiny"
 
 
 def get_recipe(name: str) -> Recipe:

@@ -1,11 +1,11 @@
 """`uss-train`: train a model from nothing by a named recipe, resumably, into one folder.
 
-    uss-train --out runs/default                          # the embedded default's recipe (tiny-sim)
+    uss-train --out runs/default                          # the embedded default's recipe (tiny)
     uss-train --out runs/short --set base.steps=1000      # the same with one field changed
     uss-train --list                                      # the recipes, and `--show` prints one as JSON
 
 Stages, in order (each skipped when a rerun finds it done; a training stage resumes from its checkpoint):
-data (the teacher's episodes), vision (the image encoder's pretraining), base (imitation), dagger (the base
+data (the teacher's episodes), vision (the image encoder's released weights), base (imitation), dagger (the base
 model's rollouts through a real uss-serve), final (imitation on both), export (OUT/export/uss-<config>.onnx).
 """
 

@@ -125,7 +125,9 @@ def test_out_is_filled_in_place_and_returned():
     assert result is not None and np.shares_memory(result, images)
     assert not np.isnan(images).any()
     np.testing.assert_array_equal(images[0], core.preprocess(frames, cfg.image_size, cfg.image_mean, cfg.image_std))
-    assert images.min() >= -1 and images.max() <= 1  # mean = std = 0.5
+    mean, std = (np.array(x, np.float32).reshape(3, 1, 1) for x in (cfg.image_mean, cfg.image_std))
+    low, high = -mean / std - 1e-5, (1 - mean) / std + 1e-5  # pixels in [0, 1], normalised
+    assert np.all(images >= low) and np.all(images <= high)
 
 
 def test_float16_output_is_the_rounded_float32_output():

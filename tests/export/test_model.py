@@ -184,6 +184,7 @@ def test_code_on_tokens_reaches_the_values_and_stays_off_without_geometry() -> N
 
 
 def test_presence_logits_are_per_view(model: USS) -> None:
+    assert CFG.presence_from_tokens  # the presence is view 1's most target-like token's logit
     inputs = tensors(mc.example_step_inputs(CFG))
     base = step(model, inputs)
     images = inputs["images"].clone()

@@ -70,16 +70,16 @@ def test_a_rerun_skips_the_stages_done_and_another_recipe_is_refused(run, uss_tr
 
 def test_recipes_are_listed_shown_and_checked(uss_train_main):
     listed = uss_train_main("--list")
-    assert listed.returncode == 0 and "tiny-sim" in listed.stdout and "debug" in listed.stdout
+    assert listed.returncode == 0 and "tiny" in listed.stdout and "debug" in listed.stdout
     shown = uss_train_main("--show", "--set", "base.steps=1000", "--set", "objective.lambda_wm=0")
     recipe = json.loads(shown.stdout)
-    assert recipe["name"] == "tiny-sim" and recipe["base"]["steps"] == 1000 and recipe["objective"]["lambda_wm"] == 0
+    assert recipe["name"] == "tiny" and recipe["base"]["steps"] == 1000 and recipe["objective"]["lambda_wm"] == 0
     for args, message in (
         (["--set", "base.stepz=5"], "Stage has no field 'stepz'; did you mean steps?"),
         (["--set", "base.steps=many"], "--set base.steps: expected int, got 'many'"),
         (["--set", "base=5"], "'base' is a group of fields"),
         (["--set", "base.steps"], "expected FIELD=VALUE"),
-        (["--recipe", "tiny-sin"], "unknown recipe 'tiny-sin' (known: tiny-sim, tiny-mnv2, debug); did you mean"),
+        (["--recipe", "tinyy"], "unknown recipe 'tinyy' (known: tiny, debug); did you mean tiny?"),
         (["--set", "base.warmup=5000"], "base.warmup must be in 0..steps-1"),
         (["--set", "base.context_frames=9"], "base.context_frames must be in 0..4 (the memory)"),
         ([], "--out: the run folder is required"),

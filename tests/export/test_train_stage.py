@@ -102,10 +102,10 @@ def test_training_moved_the_trainable_weights_only(straight):
     trained = _state(straight)
     assert not torch.equal(init["representation.proj.weight"], trained["representation.proj.weight"])
     assert torch.equal(init["text.token_embedding.weight"], trained["text.token_embedding.weight"])  # frozen
-    last, first = get_config("tiny").vision.layers - 1, 0
-    block = "vision.transformer.resblocks.{}.mlp.c_fc.weight"
-    assert not torch.equal(init[block.format(last)], trained[block.format(last)])  # the one trainable block
-    assert torch.equal(init[block.format(first)], trained[block.format(first)])
+    last = f"vision.features.{get_config('tiny').vision.layers - 1}.conv.0.weight"  # the MobileNetV2 trunk's
+    stem = "vision.features.0.0.weight"
+    assert not torch.equal(init[last], trained[last])  # the one trainable block
+    assert torch.equal(init[stem], trained[stem])
 
 
 def test_resumed_run_equals_the_straight_run(straight, sim_data, tmp_path):

@@ -82,7 +82,8 @@ def test_window_matches_the_episode(store, prompt):
     item = sampler.window(0, j, prompt)
     frames, context = D.window_frames(j, 2, CFG.memory_length)
     assert item["context_frames"] == context
-    want = (torch.from_numpy(np.asarray(ep["frames"][frames])).permute(0, 1, 4, 2, 3).float() / 255 - 0.5) / 0.5
+    mean, std = (torch.tensor(x).view(1, 1, 3, 1, 1) for x in (CFG.image_mean, CFG.image_std))
+    want = (torch.from_numpy(np.asarray(ep["frames"][frames])).permute(0, 1, 4, 2, 3).float() / 255 - mean) / std
     torch.testing.assert_close(item["images"], want, rtol=0, atol=0)
     np.testing.assert_array_equal(item["waypoints"].numpy(), ep["waypoints"][frames])
     np.testing.assert_array_equal(item["visibility"].numpy(), ep["visibility"][frames])
@@ -207,7 +208,8 @@ def test_folder_weights_share_the_draws_between_folders(sim_data, tmp_path):
     sampler = D.WindowSampler(store, CFG, loss_steps=2, folder_weights=[0.0, 1.0])
     for step in range(4):
         first = sampler.sample(0, step, "box").images[0, 0]  # [v, 3, h, w] of the window's prompt frame
-        torch.testing.assert_close(first, dagger_frames / 127.5 - 1.0)
+        mean, std = (torch.tensor(x).view(3, 1, 1) for x in (CFG.image_mean, CFG.image_std))
+        torch.testing.assert_close(first, (dagger_frames / 255 - mean) / std)
     with pytest.raises(ValueError, match="folder_weights: expected 2 weights"):
         D.WindowSampler(store, CFG, loss_steps=2, folder_weights=[1.0])
     with pytest.raises(ValueError, match="folder_weights"):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import onnx
 import pytest
 import torch
 import uss_sim  # noqa: F401  (before anything imports mujoco: it selects the offscreen backend)
@@ -42,12 +43,16 @@ def recorded(tmp_path_factory):
     return root
 
 
-@pytest.mark.parametrize("config", ["tiny", "tiny-mnv2"])
-def test_a_replay_reports_every_view(recorded, tmp_path, config, capsys):
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
     torch.manual_seed(0)
-    model = export_model(USS(get_config(config)).eval(), tmp_path / "m.onnx", {"weights": "seeded-random"})[""]
+    out = tmp_path_factory.mktemp("model") / "m.onnx"
+    return export_model(USS(get_config("tiny")).eval(), out, {"weights": "seeded-random"})[""]
+
+
+def test_a_replay_reports_every_view(recorded, exported, tmp_path, capsys):
     out = tmp_path / "report"
-    args = ["perception", "--model", str(model), "--data", str(recorded), "--every", "1", "--out", str(out)]
+    args = ["perception", "--model", str(exported), "--data", str(recorded), "--every", "1", "--out", str(out)]
     assert diagnose([*args, "--no-progress"]) == 0
     report = json.loads(out.with_suffix(".json").read_text())
     assert report["reid_score"] == "target_logits"  # every export of this code has the target head
@@ -57,12 +62,18 @@ def test_a_replay_reports_every_view(recorded, tmp_path, config, capsys):
     front = rows[0]
     assert front["visible"] > 0 and (front["presence_auroc"] is None or 0 <= front["presence_auroc"] <= 1)
     assert "| dt | front | 7 |" in out.with_suffix(".md").read_text()
-    assert diagnose(["perception", "--model", str(model), "--data", str(tmp_path), "--no-progress"]) == 2
+    assert diagnose(["perception", "--model", str(exported), "--data", str(tmp_path), "--no-progress"]) == 2
     assert "no episodes" in capsys.readouterr().err
 
 
-def test_a_model_without_a_target_head_is_read_through_its_frame_tokens(recorded, capsys):
-    from uss_serve.settings import DEFAULT_MODEL  # the embedded default predates the target head
-
-    assert diagnose(["perception", "--model", str(DEFAULT_MODEL), "--data", str(recorded), "--no-progress"]) == 0
+def test_a_model_without_a_target_head_is_read_through_its_frame_tokens(recorded, exported, capsys):
+    # an export from before the target head: the same step graph without its target_logits output, beside
+    # the same text and prompt graphs (the metadata names them)
+    graph = onnx.load(str(exported))
+    kept = [o for o in graph.graph.output if o.name != "target_logits"]
+    del graph.graph.output[:]
+    graph.graph.output.extend(kept)
+    older = exported.with_name("older.onnx")
+    onnx.save(graph, str(older))
+    assert diagnose(["perception", "--model", str(older), "--data", str(recorded), "--no-progress"]) == 0
     assert "re-identification by cosine to the prompt template" in capsys.readouterr().out
