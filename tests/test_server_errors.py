@@ -212,7 +212,7 @@ def test_http_bad_inputs(server, views):
         status, reply = http_post(
             client, path + "/step", P.step_message([jpeg[:20]] * views, 0.1, 1, 0), secret=start["secret"]
         )
-        assert (status, reply["code"]) == (400, "bad_image")
+        assert (status, reply["code"]) == (422, "bad_image")  # a JPEG that fits the schema but does not decode
         status, reply = http_post(
             client, path + "/step", P.step_message(_frames(views), 0.1, 1, 0), secret=start["secret"]
         )

@@ -22,7 +22,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from uss_client import protocol as P
 from uss_client.protocol import ProtocolError
 
-from uss_serve import __version__, http_monitoring, http_sessions, ws_stream
+from uss_serve import __version__, http_monitoring, http_sessions, openapi_contract, ws_stream
 from uss_serve.auth import BearerAuth
 from uss_serve.engine import Engine
 from uss_serve.errors import internal_error
@@ -60,6 +60,7 @@ def create_app(
     app.include_router(ws_stream.router)
     app.add_middleware(BearerAuth, token=settings.token)
     _add_error_handlers(app)
+    openapi_contract.install(app, engine.config.views, auth=settings.token is not None)
     return app
 
 
@@ -109,7 +110,9 @@ def _add_error_handlers(app: FastAPI) -> None:
     async def http_error(request: Request, exc: StarletteHTTPException):
         if exc.status_code == 405:
             err = ProtocolError("method_not_allowed", f"{request.method} is not allowed on {request.url.path[:80]}")
-        elif exc.status_code == 404:
+            # RFC 9110 (15.5.6): a 405 names the methods the route has; the router puts them in `Allow`.
+            return error_response(request, err, headers=exc.headers)
+        if exc.status_code == 404:
             err = ProtocolError("not_found", f"no route {request.url.path[:80]} (see /docs)")
         else:
             err = ProtocolError("bad_message", str(exc.detail)[:200])

@@ -42,18 +42,20 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def encode_reply(request: Request, msg: dict[str, Any], status: int = 200) -> Response:
+def encode_reply(
+    request: Request, msg: dict[str, Any], status: int = 200, headers: dict[str, str] | None = None
+) -> Response:
     if reply_format(request) == "msgpack":
-        return Response(codec.packb(msg), status_code=status, media_type=P.MSGPACK)
-    return JSONResponse(_jsonable(msg), status_code=status)
+        return Response(codec.packb(msg), status_code=status, media_type=P.MSGPACK, headers=headers)
+    return JSONResponse(_jsonable(msg), status_code=status, headers=headers)
 
 
-def error_response(request: Request, err: ProtocolError) -> Response:
+def error_response(request: Request, err: ProtocolError, headers: dict[str, str] | None = None) -> Response:
     """The {code, message} reply with the code's HTTP status, counted in the metrics once the app has them."""
     metrics = getattr(request.app.state, "metrics", None)
     if metrics is not None:
         metrics.errors.labels(code=err.code).inc()
-    return encode_reply(request, err.to_message(), status=err.http_status)
+    return encode_reply(request, err.to_message(), status=err.http_status, headers=headers)
 
 
 async def read_body_message(request: Request, kind: str, limit: int) -> dict[str, Any]:

@@ -54,8 +54,7 @@ def parse_prompt(value: Any, views: int, tokenizer: ClipTokenizer, max_nouns: in
     kind = require(value, P.F_TYPE, str, where="prompt")
     if kind not in P.PROMPT_TYPES:
         raise ProtocolError("bad_field", f"prompt type must be one of {', '.join(P.PROMPT_TYPES)}, got {kind!r:.40}")
-    view = value.get(P.P_VIEW, 0)
-    check_type(view, P.P_VIEW, int, where="prompt")
+    view = check_type(value.get(P.P_VIEW, 0), P.P_VIEW, int, where="prompt")
     if not 0 <= view < views:
         raise ProtocolError(
             "bad_view", f"prompt view must be in 0..{views - 1} (the model has {views} views), got {view}"

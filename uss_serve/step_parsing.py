@@ -119,8 +119,10 @@ def parse_geometry(msg: dict[str, Any], views: int) -> tuple[np.ndarray | None, 
     intr = as_array(intr, P.F_INTRINSICS, np.float32, (views, 4), allow_cast=True)
     poses = as_array(poses, P.F_POSES, np.float32, (views, 7), allow_cast=True)
     if not np.all(intr[:, :2] > 0):
-        raise ProtocolError("bad_field", "intrinsics fx and fy must be > 0 pixels")
+        raise ProtocolError("bad_geometry", "intrinsics fx and fy must be > 0 pixels")
     norms = np.linalg.norm(poses[:, 3:], axis=1)
     if not np.all(np.abs(norms - 1) < 1e-3):
-        raise ProtocolError("bad_field", f"poses quaternions (qw, qx, qy, qz) must be unit length, got norms {norms}")
+        raise ProtocolError(
+            "bad_geometry", f"poses quaternions (qw, qx, qy, qz) must be unit length, got norms {norms}"
+        )
     return intr, poses

@@ -102,7 +102,10 @@ TIMING_FIELDS = (
 )
 
 # --- error codes -------------------------------------------------------------------------------------------
-# code -> (HTTP status, what it means). The WS transport sends the same codes in error messages.
+# code -> (HTTP status, what it means). The WS transport sends the same codes in error messages. Over HTTP, 400
+# says the request breaks the route's documented schema (/openapi.json); 422 says it fits the schema but cannot
+# be served (what JSON Schema cannot state: a box off its frame, rows of unequal length, a text over the token
+# budget, an undecodable JPEG).
 ERROR_CODES: dict[str, tuple[int, str]] = {
     "bad_message": (400, "not a msgpack/JSON map, or undecodable"),
     "bad_array": (400, "an ndarray map is malformed or has a refused dtype"),
@@ -110,13 +113,14 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "missing_field": (400, "a required field is absent"),
     "bad_field": (400, "a field has the wrong type or an out-of-range value"),
     "bad_dtype": (400, "an array has the wrong dtype"),
-    "bad_shape": (400, "an array has the wrong shape"),
-    "bad_image": (400, "a frame is not decodable JPEG / not a uint8 RGB array"),
     "bad_view": (400, "a view index is out of range"),
-    "bad_box": (400, "the box is empty or outside the image"),
-    "bad_point": (400, "the point is outside the image"),
-    "bad_mask": (400, "the mask is undecodable, of the wrong size, or empty"),
-    "bad_text": (400, "the text is empty or too long"),
+    "bad_shape": (422, "an array has the wrong shape"),
+    "bad_image": (422, "a frame is not decodable JPEG / not a uint8 RGB array"),
+    "bad_box": (422, "the box is empty or outside the image"),
+    "bad_point": (422, "the point is outside the image"),
+    "bad_mask": (422, "the mask is undecodable, of the wrong size, or empty"),
+    "bad_text": (422, "the text is empty or too long"),
+    "bad_geometry": (422, "camera intrinsics or poses the model cannot use (focal length <= 0, a non-unit quaternion)"),
     "no_session": (409, "no session is open on this connection (send start or resume first)"),
     "session_open": (409, "a session is already open on this connection"),
     "unknown_session": (404, "no such session, or the secret does not match"),
@@ -128,7 +132,7 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "busy": (429, "too many operations of this session are queued; wait for replies"),
     "unauthorized": (401, "missing or wrong bearer token"),
     "payload_too_large": (413, "the message is larger than the server's limit"),
-    "not_ready": (503, "the model is still loading or warming up"),
+    "not_ready": (503, "the model is still loading or warming up, or the server is draining"),
     "not_found": (404, "no such HTTP route"),
     "method_not_allowed": (405, "the HTTP route exists but not with this method"),
     "internal": (500, "the server failed; details are in its log"),
@@ -172,8 +176,16 @@ def optional(
     return default if value is None else check_type(value, name, kinds, where)
 
 
+INT_RANGE = (-(2**63), 2**63 - 1)  # integer fields are 64-bit: msgpack carries no more, JSON is held to the same
+F32_MAX = 3.4e38  # a float32 array field's values lie within +-F32_MAX (larger ones would become inf)
+
+
 def check_type(value: Any, name: str, kinds: type | tuple[type, ...], where: str = "message") -> Any:
+    """`value` if it is one of `kinds` (bool is not an int). An integral float passes for an int and comes back as
+    one: JSON has one number type, so `1.0` and `1` are the same value there."""
     kinds = kinds if isinstance(kinds, tuple) else (kinds,)
+    if int in kinds and float not in kinds and isinstance(value, float) and value.is_integer():
+        value = int(value)
     if isinstance(value, bool) and bool not in kinds:
         ok = False
     else:
@@ -181,7 +193,24 @@ def check_type(value: Any, name: str, kinds: type | tuple[type, ...], where: str
     if not ok:
         names = " or ".join(k.__name__ for k in kinds)
         raise ProtocolError("bad_field", f"{where} field {name!r} must be {names}, got {type(value).__name__}")
+    integer_only = float not in kinds and isinstance(value, int) and not isinstance(value, bool)
+    if integer_only and not INT_RANGE[0] <= value <= INT_RANGE[1]:
+        raise ProtocolError("bad_field", f"{where} field {name!r} must fit in a signed 64-bit integer")
     return value
+
+
+def _numbers_only(value: Any, integral: bool) -> bool:
+    """True when every leaf of nested lists is a number (no bool, no str), integral ones where `integral`."""
+    stack = [value]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, list | tuple):
+            stack.extend(item)
+        elif isinstance(item, bool) or not isinstance(item, int | float):
+            return False
+        elif integral and isinstance(item, float) and not item.is_integer():
+            return False
+    return True
 
 
 def as_array(
@@ -200,9 +229,25 @@ def as_array(
     """
     dtype = np.dtype(dtype)
     if isinstance(value, list | tuple):
+        # numpy would take True, "7" and 7.5 into a uint8 array without a word; a JSON array must hold numbers
+        # of the field's kind, within its dtype's range.
+        integral = dtype.kind in "iu"
+        if not _numbers_only(value, integral):
+            kind = "integers" if integral else "numbers"
+            raise ProtocolError("bad_field", f"{where} field {name!r} must hold {kind} only")
         try:
-            arr = np.asarray(value, dtype=dtype)
-        except (TypeError, ValueError, OverflowError):
+            wide = np.asarray(value, dtype=np.float64)
+            if not np.all(np.isfinite(wide)):
+                raise ProtocolError("bad_field", f"{where} field {name!r} must be finite (no NaN or inf)")
+            low, high = (np.iinfo(dtype).min, np.iinfo(dtype).max) if integral else (-F32_MAX, F32_MAX)
+            if wide.size and not (low <= wide.min() and wide.max() <= high):
+                raise ProtocolError("bad_field", f"{where} field {name!r} must lie in {low:g}..{high:g}")
+            arr = wide.astype(dtype)
+        except ValueError as exc:
+            if "inhomogeneous" in str(exc):  # numpy's word for nested lists of unequal lengths
+                raise ProtocolError("bad_shape", f"{where} field {name!r}: rows of unequal length") from None
+            raise ProtocolError("bad_field", f"{where} field {name!r}: cannot read the list as {dtype}") from None
+        except (TypeError, OverflowError):
             raise ProtocolError("bad_field", f"{where} field {name!r}: cannot read the list as {dtype}") from None
     elif isinstance(value, np.ndarray):
         arr = value
