@@ -81,6 +81,12 @@ def _add_server_args(p: argparse.ArgumentParser, d: Settings) -> None:
         "--max-payload-bytes", type=int, default=d.max_payload_bytes, help="largest accepted message or HTTP body"
     )
     p.add_argument(
+        "--replica",
+        default=None,
+        help="this server's name behind a load balancer (lowercase letters and digits): its session ids start "
+        "with NAME-, which the balancer routes on (deploy/haproxy.cfg, docs/FLEET.md)",
+    )
+    p.add_argument(
         "--batch-max",
         type=int,
         default=d.batch_max,
@@ -120,6 +126,7 @@ def _settings(args: argparse.Namespace) -> Settings:
         ssl_keyfile=args.ssl_keyfile,
         max_payload_bytes=args.max_payload_bytes,
         batch_max=args.batch_max,
+        replica=args.replica,
         velocity=limits,
     )
 

@@ -40,11 +40,15 @@ class _Op:
 class Session:
     """One robot's session. Operations run one after another; queued steps coalesce to the newest."""
 
-    def __init__(self, worker: InferenceWorker, metrics: Metrics, state: TrackState) -> None:
+    def __init__(
+        self, worker: InferenceWorker, metrics: Metrics, state: TrackState, replica: str | None = None
+    ) -> None:
         self.worker = worker
         self.metrics = metrics
         self.state = state
-        self.id = secrets.token_hex(8)
+        # Behind a balancer the id names its replica (up to the first "-"), so every later call can be routed
+        # to the process that holds the session's memory.
+        self.id = secrets.token_hex(8) if replica is None else f"{replica}-{secrets.token_hex(8)}"
         self.secret = secrets.token_urlsafe(24)
         self.owner: object | None = None  # the WebSocket connection bound to it, if any
         self.last_active = time.monotonic()

@@ -83,7 +83,9 @@ class SessionManager:
                 "too_many_sessions",
                 f"the server holds its maximum of {self.settings.max_sessions} sessions; close one first",
             )
-        session = Session(self.worker, self.metrics, TrackState(self.engine, self.settings.velocity))
+        session = Session(
+            self.worker, self.metrics, TrackState(self.engine, self.settings.velocity), replica=self.settings.replica
+        )
         self._sessions[session.id] = session
         self.metrics.sessions.set(len(self._sessions))
         if bind is not None:

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import ipaddress
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 from uss_serve.velocity import VelocityLimits
 
 DEFAULT_MODEL = Path(__file__).parent / "models" / "uss-tiny.onnx"
+# A replica's name is the prefix of its session ids, up to the first "-": the balancer routes on it.
+REPLICA_NAME = re.compile(r"[a-z0-9]{1,32}")
 
 
 @dataclass(frozen=True)
@@ -28,6 +31,7 @@ class Settings:
     ssl_keyfile: Path | None = None
     max_payload_bytes: int = 32 * 1024 * 1024  # largest accepted message (three raw 1280x720 frames are 8.3 MB)
     batch_max: int = 1  # >1: step up to this many sessions in one batched graph call (GPU)
+    replica: str | None = None  # this server's name behind a balancer; session ids start with "NAME-"
     velocity: VelocityLimits = VelocityLimits()
 
     def __post_init__(self) -> None:
@@ -54,6 +58,8 @@ class Settings:
                 raise ValueError(f"{name} must be {expected[name]}, got {getattr(self, name)!r}")
         if (self.ssl_certfile is None) != (self.ssl_keyfile is None):
             raise ValueError("ssl_certfile and ssl_keyfile must be given together")
+        if self.replica is not None and not REPLICA_NAME.fullmatch(self.replica):
+            raise ValueError(f"replica must be 1-32 lowercase letters and digits, got {self.replica!r}")
         if self.token is not None and not self.token:
             raise ValueError("token must not be empty")
 

@@ -143,7 +143,9 @@ class SessionClient:
         """Open the WebSocket and read the server's metadata (the first message)."""
         from websockets.asyncio.client import connect
 
-        headers = {"Authorization": f"Bearer {self.token}"} if self.token else None
+        headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
+        if self.session_id is not None:  # a reconnect: a balancer routes it to the session's replica
+            headers[P.SESSION_HEADER] = self.session_id
         ws = await connect(
             self.url,
             additional_headers=headers,

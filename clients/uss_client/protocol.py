@@ -61,6 +61,9 @@ TOKEN_ENV = "USS_SERVE_TOKEN"  # where server and clients read the bearer token:
 HTTP_SESSIONS = "/v1/sessions"  # POST start -> session
 HTTP_MODEL = "/v1/model"  # GET metadata
 SECRET_HEADER = "x-uss-session-secret"  # HTTP calls on a session carry its secret in this header
+# A WebSocket handshake that will resume a session names it here, so that a balancer can route the connection to
+# the replica that holds it (the session id's prefix up to "-", docs/FLEET.md); servers themselves ignore it.
+SESSION_HEADER = "x-uss-session-id"
 MSGPACK = "application/msgpack"
 
 # --- fields -----------------------------------------------------------------------------------------------

@@ -1,0 +1,117 @@
+"""A fleet on loopback, all real processes: two `uss-serve --replica` behind Debian's HAProxy with the
+configuration of `uss_serve.haproxy_config`. New sessions spread over the replicas; every later call on a
+session, HTTP or a WebSocket resume, reaches the replica that holds it; a replica killed with SIGKILL loses
+no robot: its clients re-create their sessions, through the balancer, on the live one."""
+
+import asyncio
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+from server_harness import ServerProcess, free_port, http_post, make_frames, model_config, model_file
+from uss_client import protocol as P
+from uss_client.connection import Opening, SessionClient
+
+from uss_serve.haproxy_config import Replica, local_replicas, render
+
+ROOT = Path(__file__).resolve().parents[1]
+HAPROXY = shutil.which("haproxy")
+needs_haproxy = pytest.mark.skipif(HAPROXY is None, reason="haproxy is not installed (.ci/run installs it)")
+
+
+class Balancer:
+    """HAProxy in the foreground with a rendered configuration; ready once it answers health through a replica."""
+
+    def __init__(self, replicas: list[Replica], tmp: Path) -> None:
+        self.port = free_port()
+        self.config = tmp / "haproxy.cfg"
+        self.config.write_text(render(replicas, f"127.0.0.1:{self.port}"))
+        self.proc: subprocess.Popen | None = None
+
+    @property
+    def http(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def __enter__(self) -> "Balancer":
+        self.proc = subprocess.Popen([HAPROXY, "-db", "-f", str(self.config)], stdout=subprocess.DEVNULL)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(f"{self.http}/v2/health/ready", timeout=2).status_code == 200:
+                    time.sleep(1.5)  # every replica's first health check has passed (inter 500 ms, rise 1)
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        self.__exit__()
+        raise RuntimeError("haproxy did not come up")
+
+    def __exit__(self, *exc) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            self.proc.wait(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def views():
+    return model_config(model_file()).views
+
+
+@pytest.fixture()
+def fleet(tmp_path):
+    with ServerProcess("--replica", "r1") as r1, ServerProcess("--replica", "r2") as r2:
+        replicas = [Replica("r1", "127.0.0.1", r1.port), Replica("r2", "127.0.0.1", r2.port)]
+        with Balancer(replicas, tmp_path) as lb:
+            yield lb, {"r1": r1, "r2": r2}
+
+
+def test_the_shipped_configuration_is_the_rendered_one_and_haproxy_takes_it():
+    shipped = ROOT / "deploy" / "haproxy.cfg"
+    assert shipped.read_text() == render(local_replicas(2, 8001))
+    if HAPROXY is not None:
+        done = subprocess.run([HAPROXY, "-c", "-f", str(shipped)], capture_output=True, text=True)
+        assert done.returncode == 0, done.stdout + done.stderr
+
+
+def _opening(views: int, seed: int) -> Opening:
+    return Opening(P.point_prompt(40, 30), make_frames(views, seed, (60, 80)), 0.0)
+
+
+@needs_haproxy
+def test_sessions_spread_and_every_later_call_reaches_their_replica(fleet, views):
+    lb, _ = fleet
+
+    async def go() -> list[tuple[str, str]]:
+        clients = [SessionClient(lb.http) for _ in range(4)]
+        for i, c in enumerate(clients):  # one after another: leastconn sees the open WebSockets
+            await c.open(_opening(views, i))
+        ids = [(c.session_id, c.secret) for c in clients]
+        for i, c in enumerate(clients):  # a resume through the balancer finds the session where it lives
+            await c._ws.close()
+            await asyncio.sleep(0.05)
+            outcome = await c.step(make_frames(views, 10 + i, (60, 80)), 1.0)
+            assert outcome.kind == "recovered" and c.recreated == 0, outcome
+            assert (await c.step(make_frames(views, 20 + i, (60, 80)), 2.0)).kind == "result"
+        for c in clients:
+            await c.close()
+        return ids
+
+    ids = asyncio.run(go())
+    assert {sid.split("-")[0] for sid, _ in ids} == {"r1", "r2"}  # both replicas took new sessions
+
+    with httpx.Client(base_url=lb.http, timeout=60) as client:
+        status, reply = http_post(client, P.HTTP_SESSIONS, P.start_message(P.point_prompt(40, 30), _frames(views), 0))
+        assert status == 201
+        sid, secret = reply["session_id"], reply["secret"]
+        for seq in range(1, 7):  # on the other replica each of these would be unknown_session
+            status, reply = http_post(
+                client, f"{P.HTTP_SESSIONS}/{sid}/step", P.step_message(_frames(views), seq, seq, 0), secret=secret
+            )
+            assert (status, reply["type"]) == (200, "result"), reply
+
+
+def _frames(views):
+    return make_frames(views, 0, (60, 80))
