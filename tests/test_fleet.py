@@ -4,55 +4,21 @@ session, HTTP or a WebSocket resume, reaches the replica that holds it; a replic
 no robot: its clients re-create their sessions, through the balancer, on the live one."""
 
 import asyncio
-import shutil
 import subprocess
 import time
 from pathlib import Path
 
 import httpx
 import pytest
-from server_harness import ServerProcess, free_port, http_post, make_frames, model_config, model_file
+from fleet_harness import HAPROXY, Balancer, Robots, image_folders
+from server_harness import ServerProcess, http_post, make_frames, model_config, model_file
 from uss_client import protocol as P
 from uss_client.connection import Opening, SessionClient
 
 from uss_serve.haproxy_config import Replica, local_replicas, render
 
 ROOT = Path(__file__).resolve().parents[1]
-HAPROXY = shutil.which("haproxy")
 needs_haproxy = pytest.mark.skipif(HAPROXY is None, reason="haproxy is not installed (.ci/run installs it)")
-
-
-class Balancer:
-    """HAProxy in the foreground with a rendered configuration; ready once it answers health through a replica."""
-
-    def __init__(self, replicas: list[Replica], tmp: Path) -> None:
-        self.port = free_port()
-        self.config = tmp / "haproxy.cfg"
-        self.config.write_text(render(replicas, f"127.0.0.1:{self.port}"))
-        self.proc: subprocess.Popen | None = None
-
-    @property
-    def http(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    def __enter__(self) -> "Balancer":
-        self.proc = subprocess.Popen([HAPROXY, "-db", "-f", str(self.config)], stdout=subprocess.DEVNULL)
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(f"{self.http}/v2/health/ready", timeout=2).status_code == 200:
-                    time.sleep(1.5)  # every replica's first health check has passed (inter 500 ms, rise 1)
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        self.__exit__()
-        raise RuntimeError("haproxy did not come up")
-
-    def __exit__(self, *exc) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            self.proc.wait(timeout=10)
 
 
 @pytest.fixture(scope="module")
@@ -115,3 +81,35 @@ def test_sessions_spread_and_every_later_call_reaches_their_replica(fleet, views
 
 def _frames(views):
     return make_frames(views, 0, (60, 80))
+
+
+def killed_replica_run(fleet, views, tmp_path, seconds: float = 10.0):
+    """Six robots streaming at 10 Hz through the balancer; replica r1 killed with SIGKILL once all stream.
+    Returns (when it was killed, the robots' runs)."""
+    lb, servers = fleet
+    robots = Robots(f"ws://127.0.0.1:{lb.port}", 6, image_folders(tmp_path / "frames", views), tmp_path, seconds)
+    robots.start().wait_streaming()
+    killed_at = time.monotonic()
+    servers["r1"].proc.kill()
+    servers["r1"].proc.wait()
+    assert robots.join(seconds + 60) == [0] * 6  # every robot ran to its end: none was lost
+    return killed_at, robots.runs()
+
+
+@needs_haproxy
+def test_a_killed_replica_loses_no_robot(fleet, views, tmp_path):
+    killed_at, runs = killed_replica_run(fleet, views, tmp_path)
+    on_killed = [run for run in runs if run.replica_at(killed_at) == "r1"]
+    on_live = [run for run in runs if run.replica_at(killed_at) == "r2"]
+    assert on_killed and on_live and len(on_killed) + len(on_live) == 6
+    for run in on_killed:
+        stop = next(e for e in run.events("watchdog") if e["t"] > killed_at)
+        assert stop["reason"].startswith("link down")  # stopped at once, not a deadline later
+        (recreated,) = run.events("recreated")
+        assert "stored first frame and prompt" in recreated["message"]  # the same target
+        after = [r for r in run.results() if r["t"] > killed_at]
+        assert after and all(r["session"].startswith("r2-") for r in after)  # tracking again, on the live replica
+        assert run.summary()["recreated"] == 1
+    for run in on_live:  # the other replica's robots never noticed
+        assert run.summary()["recreated"] == 0 and run.summary()["reconnects"] == 0
+        assert not [e for e in run.events("watchdog") if e["reason"].startswith("link down")]

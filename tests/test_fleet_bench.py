@@ -1,0 +1,78 @@
+"""Fleet figures (off by default: `pytest -m bench tests/test_fleet_bench.py -s`): the loopback fleet of
+tests/test_fleet.py, timed. Printed as JSON lines: how soon each robot of a killed replica is tracking again,
+what a session's prompt encoding costs of that, and the deadline stops of the robots on the other replica."""
+
+import asyncio
+import json
+import time
+
+import pytest
+from fleet_harness import Balancer
+from server_harness import ServerProcess, model_config, model_file
+from test_fleet import _opening, killed_replica_run, needs_haproxy
+from uss_client.connection import SessionClient
+
+from uss_serve.haproxy_config import Replica
+
+
+@pytest.fixture()
+def fleet(tmp_path):
+    with ServerProcess("--replica", "r1") as r1, ServerProcess("--replica", "r2") as r2:
+        replicas = [Replica("r1", "127.0.0.1", r1.port), Replica("r2", "127.0.0.1", r2.port)]
+        with Balancer(replicas, tmp_path) as lb:
+            yield lb, {"r1": r1, "r2": r2}
+
+
+@pytest.mark.bench
+@needs_haproxy
+def test_failover_times(fleet, tmp_path):
+    views = model_config(model_file()).views
+    killed_at, runs = killed_replica_run(fleet, views, tmp_path)
+    recovered, stopped, deadline_stops = [], [], 0
+    for run in runs:
+        if run.replica_at(killed_at) == "r1":
+            recovered.append(next(r["t"] for r in run.results() if r["t"] > killed_at) - killed_at)
+            stopped.append(next(e["at"] for e in run.events("watchdog") if e["t"] > killed_at) - killed_at)
+        else:
+            deadline_stops += sum(e["reason"] == "deadline" for e in run.events("watchdog") if e["t"] > killed_at)
+    print(
+        json.dumps(
+            {
+                "killed_replica_robots": len(recovered),
+                "tracking_again_s": sorted(recovered),
+                "stopped_after_s": sorted(stopped),
+                "other_replica_deadline_stops": deadline_stops,
+            }
+        )
+    )
+
+
+@pytest.mark.bench
+@needs_haproxy
+def test_prompt_encoding_share_of_a_start(fleet):
+    """What carrying the encoded prompt to a new replica could save: the start's prompt_ms, against its total."""
+    lb, _ = fleet
+    views = model_config(model_file()).views
+
+    async def go():
+        out = []
+        for i in range(10):
+            client = SessionClient(lb.http)
+            began = time.perf_counter()
+            reply = await client.open(_opening(views, i))
+            wall = (time.perf_counter() - began) * 1000
+            timing = reply["result"]["server_timing"]
+            out.append((timing["prompt_ms"], timing["total_ms"], wall))
+            await client.close()
+        return out
+
+    rows = asyncio.run(go())[2:]  # the first starts warm the connection and the graphs up
+    print(
+        json.dumps(
+            {
+                "prompt_ms": sorted(r[0] for r in rows),
+                "start_total_ms": sorted(r[1] for r in rows),
+                "connect_and_start_ms": sorted(round(r[2], 1) for r in rows),
+            }
+        )
+    )
