@@ -4,6 +4,8 @@ session, HTTP or a WebSocket resume, reaches the replica that holds it; a replic
 no robot: its clients re-create their sessions, through the balancer, on the live one."""
 
 import asyncio
+import contextlib
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -113,3 +115,38 @@ def test_a_killed_replica_loses_no_robot(fleet, views, tmp_path):
     for run in on_live:  # the other replica's robots never noticed
         assert run.summary()["recreated"] == 0 and run.summary()["reconnects"] == 0
         assert not [e for e in run.events("watchdog") if e["reason"].startswith("link down")]
+
+
+def rolling_run(fleet, views, tmp_path, stack, seconds: float = 40.0):
+    """The killed-replica run, then the replica replaced on its port and the other one drained with SIGTERM.
+    Returns (when r1 was killed, when r2 was told to drain, the robots' runs, r2's exit code)."""
+    lb, servers = fleet
+    robots = Robots(f"ws://127.0.0.1:{lb.port}", 6, image_folders(tmp_path / "frames", views), tmp_path, seconds)
+    robots.start().wait_streaming()
+    killed_at = time.monotonic()
+    servers["r1"].proc.kill()
+    servers["r1"].proc.wait()
+    stack.enter_context(ServerProcess("--replica", "r1", "--port", str(servers["r1"].port)))
+    time.sleep(1.5)  # the balancer's health check has seen it (every 500 ms, up after one success)
+    drained_at = time.monotonic()
+    servers["r2"].proc.terminate()  # SIGTERM: drain
+    exit_code = servers["r2"].proc.wait(timeout=60)
+    assert robots.join(seconds + 60) == [0] * 6  # every robot ran to its end: none was lost
+    return killed_at, drained_at, robots.runs(), exit_code
+
+
+@needs_haproxy
+def test_a_drained_replica_moves_its_robots_without_stopping_them(fleet, views, tmp_path):
+    with contextlib.ExitStack() as stack:
+        killed_at, drained_at, runs, exit_code = rolling_run(fleet, views, tmp_path, stack)
+    assert exit_code in (0, -signal.SIGTERM)  # it exited by itself once its clients had gone
+    drained = [run for run in runs if run.replica_at(drained_at) == "r2"]
+    assert len(drained) == 6  # after the kill every robot was on r2
+    for run in drained:
+        (moved,) = run.events("moved")
+        assert moved["t"] > drained_at and run.summary()["moves"] == 1
+        after = [r for r in run.results() if r["t"] > moved["t"]]
+        assert after and all(r["session"].startswith("r1-") for r in after)  # tracking on the replacement
+        # Moved, not lost: the link to the draining replica never dropped under the robot.
+        assert not [e for e in run.events("watchdog") if e["t"] > drained_at and e["reason"].startswith("link")]
+        assert not [e for e in run.events("link_down") if e["t"] > drained_at]

@@ -57,7 +57,8 @@ def test_ws_session_matches_reference(server, views, kind):
     prompt = _prompts(views)[kind]
     ref = Reference()
     with WsClient(server) as ws:
-        assert ws.metadata["type"] == P.METADATA and ws.metadata["protocol_version"] == P.PROTOCOL_VERSION
+        # A client that names no protocol version (this one) is served version 1, as before version 2 existed.
+        assert ws.metadata["type"] == P.METADATA and ws.metadata["protocol_version"] == 1
         frames = _frames(views, 0)
         reply = ws.request(P.start_message(prompt, frames, timestamp=10.0, request_id="s"))
         assert reply["type"] == P.SESSION and reply["id"] == "s" and reply["epoch"] == 0, reply

@@ -212,7 +212,8 @@ def test_health_ready_and_metrics(server, views):
         paths = client.get("/openapi.json").json()["paths"]  # the HTTP part of the protocol, documented
         assert {P.HTTP_SESSIONS, P.HTTP_SESSIONS + "/{session_id}/step", P.HTTP_MODEL} <= set(paths)
         meta = client.get(P.HTTP_MODEL).json()
-        assert meta["views"] == views and meta["protocol_version"] == P.PROTOCOL_VERSION
+        assert meta["views"] == views and meta["protocol_version"] == 1  # no X-USS-Protocol header: version 1
+        assert client.get(P.HTTP_MODEL, headers={P.PROTOCOL_HEADER: "2"}).json()["protocol_version"] == 2
         # The model file's own provenance decides what the server reports (the embedded default is trained).
         untrained = not model_metadata(model_file())["provenance"].get("trained", False)
         assert meta["model"]["untrained"] is untrained and set(meta["prompt_types"]) == set(P.PROMPT_TYPES)

@@ -14,6 +14,7 @@ from uss_client import protocol as P
 
 from uss_serve import core
 from uss_serve.app import create_app
+from uss_serve.drain import DrainingServer
 from uss_serve.engine import Engine, ModelError
 from uss_serve.settings import DEFAULT_MODEL, Settings
 from uss_serve.velocity import VelocityLimits
@@ -81,6 +82,13 @@ def _add_server_args(p: argparse.ArgumentParser, d: Settings) -> None:
         "--max-payload-bytes", type=int, default=d.max_payload_bytes, help="largest accepted message or HTTP body"
     )
     p.add_argument(
+        "--drain-timeout",
+        type=float,
+        default=d.drain_timeout,
+        help="on SIGTERM: stop taking sessions, tell connected clients to move, and exit once they have gone or "
+        "after this many seconds (0 = exit at once)",
+    )
+    p.add_argument(
         "--replica",
         default=None,
         help="this server's name behind a load balancer (lowercase letters and digits): its session ids start "
@@ -127,6 +135,7 @@ def _settings(args: argparse.Namespace) -> Settings:
         max_payload_bytes=args.max_payload_bytes,
         batch_max=args.batch_max,
         replica=args.replica,
+        drain_timeout=args.drain_timeout,
         velocity=limits,
     )
 
@@ -191,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
         ssl_keyfile=settings.ssl_keyfile,
         timeout_graceful_shutdown=5,
     )
-    uvicorn.Server(config).run(sockets=[sock])
+    DrainingServer(config, app, settings.drain_timeout).run(sockets=[sock])
     return 0
 
 

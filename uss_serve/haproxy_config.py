@@ -44,10 +44,11 @@ defaults
     timeout server 30s
     # A robot's WebSocket is a tunnel once upgraded; its client pings every 2 s.
     timeout tunnel 1h
-    # A connection that cannot be made (a replica killed) goes to another replica, at once.
+    # A connection that cannot be made (a replica killed), or a handshake a draining replica refuses (503),
+    # goes to another replica, at once.
     retries 2
     option redispatch 1
-    retry-on conn-failure empty-response
+    retry-on conn-failure empty-response 503
 
 frontend uss
     bind {bind}

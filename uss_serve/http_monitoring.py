@@ -27,8 +27,11 @@ async def live() -> JSONResponse:
     responses={503: {"description": "not_ready: {code, message}"}},
 )
 async def ready(request: Request) -> Response:
-    if not request.app.state.operations.ready:
+    ops = request.app.state.operations
+    if not ops.ready:
         return error_response(request, ProtocolError("not_ready", "the model is still warming up"))
+    if ops.draining:  # the balancer sends no new session here; the sessions open are still served
+        return error_response(request, ProtocolError("not_ready", "draining: no new sessions"))
     return JSONResponse({"ready": True})
 
 

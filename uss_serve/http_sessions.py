@@ -123,4 +123,5 @@ async def close_session(request: Request, session_id: str, secret: str | None = 
 
 @router.get(P.HTTP_MODEL, summary="Model metadata: the same map a WebSocket client gets first")
 async def model_metadata(request: Request) -> Response:
-    return encode_reply(request, _ops(request).metadata())
+    version = P.negotiated_version(request.headers.get(P.PROTOCOL_HEADER))
+    return encode_reply(request, _ops(request).metadata(version))

@@ -21,12 +21,13 @@ from uss_serve.tokenizer import MAX_PROMPT_CHARS
 _ABSOLUTE_PATH = re.compile(r"^(?:/|~|[A-Za-z]:[\\/])")
 
 
-def metadata_message(engine: Engine, settings: Settings) -> dict[str, Any]:
-    """The model, its input and output sizes, and the server's limits (sizes in pixels, times in seconds)."""
+def metadata_message(engine: Engine, settings: Settings, version: int = P.PROTOCOL_VERSION) -> dict[str, Any]:
+    """The model, its input and output sizes, and the server's limits (sizes in pixels, times in seconds), for a
+    client spoken to in protocol `version`."""
     cfg = engine.config
     return {
         P.F_TYPE: P.METADATA,
-        "protocol_version": P.PROTOCOL_VERSION,
+        "protocol_version": version,
         "server_version": __version__,
         "model": {
             "file": engine.path.name,

@@ -42,19 +42,28 @@ class ProtocolOperations:
         self.sessions = sessions
         self.tokenizer = ClipTokenizer(context_length=engine.config.text.context_length)
         self.ready = False
+        self.draining = False  # set by a SIGTERM (uss_serve.drain): no new sessions, sessions open go on
+        self.connections: set = set()  # the open WebSocket connections, told to move when draining
 
     def require_ready(self) -> None:
         if not self.ready:
             raise ProtocolError("not_ready", "the model is still warming up; retry in a moment")
 
-    def metadata(self) -> dict[str, Any]:
+    def require_accepting(self) -> None:
+        """New sessions only on a warmed-up server that is not draining."""
+        self.require_ready()
+        if self.draining:
+            raise ProtocolError("not_ready", "this server is draining: it takes no new sessions; open one elsewhere")
+
+    def metadata(self, version: int = P.PROTOCOL_VERSION) -> dict[str, Any]:
         """What a client needs to know before it sends anything (first WS message; GET /v1/model)."""
-        return metadata_message(self.engine, self.settings)
+        return metadata_message(self.engine, self.settings, version)
 
     async def start(
         self, msg: dict[str, Any], received: float, bind: Callable[[Session], None] | None = None
     ) -> tuple[Session, dict[str, Any]]:
         """start -> session: id, secret, epoch and the first step's result."""
+        self.require_accepting()
         spec, request = self._parse_opening(msg, received)
         intrinsics, poses = parse_geometry(msg, self.engine.config.views)
         session, result = await self.sessions.open(spec, request, intrinsics, poses, bind)

@@ -69,6 +69,11 @@ class SessionManager:
     def count(self) -> int:
         return len(self._sessions)
 
+    @property
+    def any_busy(self) -> bool:
+        """Whether some session has an operation queued or running (a drain waits for it)."""
+        return any(session.busy for session in self._sessions.values())
+
     async def open(
         self,
         spec: PromptSpec,

@@ -31,6 +31,7 @@ class Settings:
     ssl_keyfile: Path | None = None
     max_payload_bytes: int = 32 * 1024 * 1024  # largest accepted message (three raw 1280x720 frames are 8.3 MB)
     batch_max: int = 1  # >1: step up to this many sessions in one batched graph call (GPU)
+    drain_timeout: float = 10.0  # seconds a SIGTERM waits for clients to move elsewhere (0: exit at once)
     replica: str | None = None  # this server's name behind a balancer; session ids start with "NAME-"
     velocity: VelocityLimits = VelocityLimits()
 
@@ -44,6 +45,7 @@ class Settings:
             "session_idle_timeout": self.session_idle_timeout > 0,
             "max_payload_bytes": self.max_payload_bytes >= 1024,
             "batch_max": 1 <= self.batch_max <= 64,
+            "drain_timeout": self.drain_timeout >= 0,
         }
         expected = {
             "port": "in 0..65535",
@@ -52,6 +54,7 @@ class Settings:
             "session_idle_timeout": "> 0",
             "max_payload_bytes": ">= 1024",
             "batch_max": "in 1..64",
+            "drain_timeout": ">= 0",
         }
         for name, ok in checks.items():
             if not ok:

@@ -8,6 +8,7 @@ import time
 from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from fastapi.responses import JSONResponse
 from uss_client import codec
 from uss_client import protocol as P
 from uss_client.protocol import ProtocolError
@@ -24,8 +25,9 @@ router = APIRouter()
 class StreamConnection:
     """One client connection. Protocol steps:
 
-    1. Accept; with --token, a missing or wrong bearer token gets an `unauthorized` error and close 1008.
-    2. Send the metadata message.
+    1. Refuse the handshake with HTTP 503 while draining (a balancer retries it on another replica); accept
+       otherwise. With --token, a missing or wrong bearer token gets an `unauthorized` error and close 1008.
+    2. Send the metadata message, in the protocol version the client asked for (PROTOCOL_HEADER; none: 1).
     3. Read messages until the client goes: each is decoded and checked, then run as its own task, so the
        reader keeps reading while a step runs (a newer frame can overtake a queued one) and replies are
        sent as they are ready, by one writer task. A recoverable error is answered and reading goes on.
@@ -39,8 +41,17 @@ class StreamConnection:
         self.session: Session | None = None
         self._out: asyncio.Queue[dict[str, Any] | None] = asyncio.Queue()
         self._tasks: set[asyncio.Task] = set()
+        self.version = P.negotiated_version(ws.headers.get(P.PROTOCOL_HEADER))
+
+    def tell(self, msg: dict[str, Any]) -> None:
+        """Send a message nobody asked for (the drain's move notice)."""
+        self._out.put_nowait(msg)
 
     async def run(self) -> None:
+        if self.ops.draining:
+            err = ProtocolError("not_ready", "this server is draining: it takes no new connections")
+            await self.ws.send_denial_response(JSONResponse(err.to_message(), status_code=err.http_status))
+            return
         await self.ws.accept()
         if not bearer_ok(self.ws.headers.get("authorization"), self.ops.settings.token):
             err = ProtocolError("unauthorized", "this server needs 'Authorization: Bearer <token>' on the handshake")
@@ -49,9 +60,10 @@ class StreamConnection:
             await self.ws.close(code=1008)
             return
         self.metrics.connections.inc()
+        self.ops.connections.add(self)
         writer = asyncio.create_task(self._write())
         try:
-            await self._out.put(self.ops.metadata())
+            await self._out.put(self.ops.metadata(self.version))
             await self._read()
         except WebSocketDisconnect:
             pass
@@ -62,6 +74,7 @@ class StreamConnection:
             writer.cancel()
             if self.session is not None and self.session.owner is self:
                 self.session.owner = None
+            self.ops.connections.discard(self)
             self.metrics.connections.dec()
 
     async def _write(self) -> None:
@@ -120,6 +133,7 @@ class StreamConnection:
         """Answer resume and close at once; run start, step, prompt and reset as tasks (they queue for the model)."""
         self.ops.require_ready()
         if kind == P.START:
+            self.ops.require_accepting()
             self._start(msg, received)
         elif kind == P.RESUME:
             self._resume(msg)

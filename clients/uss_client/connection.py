@@ -15,6 +15,11 @@ memory and its epoch for its idle timeout. If the session is gone (expired, or t
 client opens a new one from the stored first frames and prompt and reports it: the target is the same, but
 the memory starts empty. The start reply of a re-created session is about the stored (old) frames, so it is
 never handed out as a command.
+
+When a draining server says `move` (protocol version 2), the client opens a new session from the same stored
+frames and prompt on a second connection made without the session header (so a balancer sends it to another
+replica), while steps go on over the first; the next step after that start has succeeded goes over the new
+connection, and the old session is closed. The robot is not stopped for it.
 """
 
 from __future__ import annotations
@@ -95,7 +100,8 @@ class SessionClient:
     url: ws:// or wss:// of the server, with or without the /v1/stream path.
     reply_timeout: seconds a request waits for its reply before `step` reports "timeout".
     max_outage: seconds of failed reconnecting before `step` raises OutageTooLong (None: keep trying).
-    on_event: called with (kind, message) for "link_down", "reconnected", "resumed", "recreated", "late".
+    on_event: called with (kind, message) for "link_down", "reconnected", "resumed", "recreated", "late", "move"
+        and "moved".
     reconnect: False for a caller that must not go on without a reply to every step (an evaluation, see
         blocking.py): `step` then raises LinkLost when the link drops and returns a lost session as "error",
         instead of resuming or re-creating it.
@@ -130,7 +136,9 @@ class SessionClient:
         self.seq = 0
         self.reconnects = 0
         self.recreated = 0
+        self.moves = 0  # sessions moved to another server because the one they were on was draining
         self.late_replies = 0
+        self._move: asyncio.Task | None = None  # opening the session elsewhere, after a move notice
         self._ws = None
         self._lost: str | None = None  # why the link went down, until it is recovered
         self._recovering = False
@@ -141,10 +149,21 @@ class SessionClient:
     # --- public ----------------------------------------------------------------------------------------
     async def connect(self) -> dict[str, Any]:
         """Open the WebSocket and read the server's metadata (the first message)."""
+        ws, first = await self._open_link(affinity=True)
+        self._ws = ws
+        self.metadata = first
+        self._reader = asyncio.create_task(self._read(ws))
+        return first
+
+    async def _open_link(self, affinity: bool):
+        """A new WebSocket and the server's metadata. With `affinity`, a known session's id goes in the handshake
+        (P.SESSION_HEADER) so that a balancer routes it to the session's replica."""
         from websockets.asyncio.client import connect
 
-        headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
-        if self.session_id is not None:  # a reconnect: a balancer routes it to the session's replica
+        headers = {P.PROTOCOL_HEADER: str(P.PROTOCOL_VERSION)}
+        if self.token:
+            headers["Authorization"] = f"Bearer {self.token}"
+        if affinity and self.session_id is not None:
             headers[P.SESSION_HEADER] = self.session_id
         ws = await connect(
             self.url,
@@ -161,18 +180,15 @@ class SessionClient:
             P.raise_if_error(first)  # e.g. unauthorized: the server closes right after
             if first.get(P.F_TYPE) != P.METADATA:
                 raise ProtocolError("bad_message", f"expected the server's metadata first, got {first.get(P.F_TYPE)!r}")
-            if first.get("protocol_version") != P.PROTOCOL_VERSION:
+            if first.get("protocol_version") not in P.PROTOCOL_VERSIONS:
                 raise ProtocolError(
                     "bad_message",
-                    f"server speaks protocol {first.get('protocol_version')!r}, this client {P.PROTOCOL_VERSION}",
+                    f"server speaks protocol {first.get('protocol_version')!r}, this client {P.PROTOCOL_VERSIONS}",
                 )
         except BaseException:
             await ws.close()
             raise
-        self._ws = ws
-        self.metadata = first
-        self._reader = asyncio.create_task(self._read(ws))
-        return first
+        return ws, first
 
     async def open(self, opening: Opening) -> dict[str, Any]:
         """Connect (if needed) and start the session; returns the session reply (with its first result)."""
@@ -189,6 +205,8 @@ class SessionClient:
         instead of recovering, and a lost session is an "error"."""
         if self.opening is None:
             raise RuntimeError("SessionClient.step needs an open session: call open() first")
+        if self._move is not None and (self._move.done() or self._ws is None):
+            await self._finish_move()
         if self._ws is None:
             why = self._lost or "not connected"
             if not self.reconnect:
@@ -224,6 +242,9 @@ class SessionClient:
 
     async def close(self) -> None:
         """Close the session on the server (best effort) and the connection."""
+        if self._move is not None:
+            self._move.cancel()
+            self._move = None
         ws = self._ws
         if ws is None:
             return
@@ -237,8 +258,8 @@ class SessionClient:
             await self._drop(ws)
 
     # --- requests --------------------------------------------------------------------------------------
-    async def _request(self, msg: dict[str, Any], timeout: float | None = None) -> dict[str, Any]:
-        ws = self._ws
+    async def _request(self, msg: dict[str, Any], timeout: float | None = None, ws=None) -> dict[str, Any]:
+        ws = ws or self._ws
         if ws is None:
             raise LinkLost("not connected")
         request_id = next(self._ids)
@@ -268,6 +289,9 @@ class SessionClient:
                     msg = codec.unpackb(raw)
                 except codec.CodecError as exc:
                     log.warning("undecodable message from the server: %s", exc)
+                    continue
+                if isinstance(msg, dict) and msg.get(P.F_TYPE) == P.MOVE and ws is self._ws:
+                    self._start_move(msg)
                     continue
                 future = self._waiting.get(msg.get(P.F_ID)) if isinstance(msg, dict) else None
                 if future is not None and not future.done():
@@ -326,6 +350,78 @@ class SessionClient:
             f"session {old} is gone ({code}); opened session {self.session_id} from the stored first frame and "
             f"prompt ({why}); the target is the same but the model's memory starts empty",
         )
+
+    # --- moving off a draining server -------------------------------------------------------------------
+    def _start_move(self, notice: dict[str, Any]) -> None:
+        deadline = notice.get("deadline_s")
+        deadline = float(deadline) if isinstance(deadline, int | float) and deadline > 0 else 10.0
+        self.on_event("move", f"the server is draining ({notice.get('reason', '')}): moving the session elsewhere")
+        if self._move is None and self.reconnect and self.opening is not None:
+            self._move = asyncio.create_task(self._open_elsewhere(time.monotonic() + deadline))
+
+    async def _open_elsewhere(self, deadline: float):
+        """A new connection without the session header and a session started there from the stored opening;
+        retried (a balancer may still pick the draining server for a moment) until `deadline`."""
+        o = self.opening
+        failure: BaseException | None = None
+        for delay in self.backoff.delays():
+            ws = reader = None
+            try:
+                ws, first = await self._open_link(affinity=False)
+                reader = asyncio.create_task(self._read(ws))
+                start = P.start_message(o.prompt, o.frames, o.timestamp, o.intrinsics, o.poses)
+                reply = P.raise_if_error(await self._request(start, ws=ws))
+                if reply.get(P.F_TYPE) == P.SESSION:
+                    return ws, reader, first, reply
+                failure = ProtocolError("bad_message", f"expected a session reply, got {reply.get(P.F_TYPE)!r}")
+            except ProtocolError as exc:
+                if exc.code not in RETRY:
+                    raise
+                failure = exc
+            except Exception as exc:  # noqa: BLE001 - OSError, timeouts, a handshake refused while draining
+                failure = exc
+            if reader is not None:
+                reader.cancel()
+            if ws is not None:
+                await self._drop_link(ws)
+            if time.monotonic() + delay > deadline:
+                raise OutageTooLong(f"could not open the session elsewhere before the drain ended: {failure}")
+            await asyncio.sleep(delay)
+
+    async def _finish_move(self) -> None:
+        """Go on over the new connection (when the move succeeded) and close the old session; otherwise leave the
+        session to the ordinary recovery when the draining server goes."""
+        task, self._move = self._move, None
+        try:
+            ws, reader, first, reply = await task
+        except Exception as exc:  # noqa: BLE001 - the old link's recovery takes over
+            log.warning("moving the session failed: %s", exc)
+            return
+        old_ws, old_reader, old_id = self._ws, self._reader, self.session_id
+        self._ws, self._reader, self.metadata = ws, reader, first
+        self.session_id, self.secret = reply[P.F_SESSION_ID], reply[P.F_SECRET]
+        self.epoch = reply.get(P.F_EPOCH, 0)
+        self.seq = reply.get("result", {}).get(P.F_SEQ, 0)
+        self.moves += 1
+        self.on_event("moved", f"session {old_id} moved to {self.session_id} (same first frame and prompt)")
+        if old_ws is not None:
+            asyncio.create_task(self._retire(old_ws, old_reader))
+
+    async def _retire(self, ws, reader) -> None:
+        try:
+            await self._request(P.close_message(), timeout=1.0, ws=ws)
+        except (TimeoutError, LinkLost, OSError):
+            pass
+        if reader is not None:
+            reader.cancel()
+        await self._drop_link(ws)
+
+    @staticmethod
+    async def _drop_link(ws) -> None:
+        try:
+            await asyncio.wait_for(ws.close(), 1.0)
+        except Exception:  # noqa: BLE001 - the connection is being discarded
+            pass
 
     async def _recover(self, why: str) -> None:
         """Reconnect with backoff until the session is resumed or re-created."""

@@ -156,6 +156,7 @@ async def drive(
         session=client.session_id,
         reconnects=client.reconnects,
         recreated=client.recreated,
+        moves=client.moves,
         watchdog_stops=len(watchdog.stops),
         stale_replies=watchdog.stale_replies,
     )

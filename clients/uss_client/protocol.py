@@ -13,6 +13,9 @@ WebSocket /v1/stream, in order:
      client -> server  prompt     (re-prompt: new prompt + frames)        -> prompted (with a first result)
      client -> server  reset      (clear memory and plan)                 -> reset
      client -> server  close                                              -> closed
+  Any time (version 2): server -> client  move  (reason, deadline_s): the server is draining; the client opens
+     a new session on another server (through the balancer) while this connection is still served, then
+     closes this one.
   Any message may carry "id" (str or int); the reply to it echoes it. Errors come back as
   {"type": "error", "code", "message", "id"?, "seq"?}; the connection stays open unless the code is fatal.
 
@@ -30,7 +33,12 @@ from typing import Any
 
 import numpy as np
 
-PROTOCOL_VERSION = 1
+# Version 2 adds the server's `move` notice (a draining server asks its clients to open their sessions
+# elsewhere). A client says which version it speaks in the PROTOCOL_HEADER of its handshake (none: 1), and the
+# server answers in that version, so a version-1 client is served exactly as before.
+PROTOCOL_VERSION = 2
+PROTOCOL_VERSIONS = (1, 2)  # what this side speaks
+PROTOCOL_HEADER = "x-uss-protocol"
 
 # --- message types ----------------------------------------------------------------------------------------
 # client -> server
@@ -51,6 +59,7 @@ RESET_DONE = "reset"  # reply to reset: epoch
 CLOSED = "closed"
 DROPPED = "dropped"
 ERROR = "error"
+MOVE = "move"  # (version 2) unsolicited: this server is draining; open the session elsewhere within deadline_s
 
 PROMPT_TYPES = ("text", "point", "box", "mask")
 
@@ -135,7 +144,7 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "busy": (429, "too many operations of this session are queued; wait for replies"),
     "unauthorized": (401, "missing or wrong bearer token"),
     "payload_too_large": (413, "the message is larger than the server's limit"),
-    "not_ready": (503, "the model is still loading or warming up, or the server is draining"),
+    "not_ready": (503, "the model is still loading or warming up, or the server is draining (no new sessions)"),
     "not_found": (404, "no such HTTP route"),
     "method_not_allowed": (405, "the HTTP route exists but not with this method"),
     "internal": (500, "the server failed; details are in its log"),
@@ -337,6 +346,16 @@ def reset_message(request_id: str | int | None = None) -> dict[str, Any]:
 
 def close_message(request_id: str | int | None = None) -> dict[str, Any]:
     return _with_id({F_TYPE: CLOSE}, request_id)
+
+
+def negotiated_version(header: str | None) -> int:
+    """The protocol version to speak with a client that sent `header` (PROTOCOL_HEADER) on its handshake: its
+    own when this side speaks it, the newest this side speaks when the client's is newer, 1 without one."""
+    try:
+        wanted = int(header) if header else 1
+    except ValueError:
+        return 1
+    return max(v for v in PROTOCOL_VERSIONS if v <= max(wanted, 1))
 
 
 def _with_id(msg: dict[str, Any], request_id: str | int | None) -> dict[str, Any]:
