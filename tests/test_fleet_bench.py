@@ -3,13 +3,14 @@ tests/test_fleet.py, timed. Printed as JSON lines: how soon each robot of a kill
 what a session's prompt encoding costs of that, and the deadline stops of the robots on the other replica."""
 
 import asyncio
+import contextlib
 import json
 import time
 
 import pytest
 from fleet_harness import Balancer
 from server_harness import ServerProcess, model_config, model_file
-from test_fleet import _opening, killed_replica_run, needs_haproxy
+from test_fleet import _opening, killed_replica_run, needs_haproxy, rolling_run
 from uss_client.connection import SessionClient
 
 from uss_serve.haproxy_config import Replica
@@ -73,6 +74,41 @@ def test_prompt_encoding_share_of_a_start(fleet):
                 "prompt_ms": sorted(r[0] for r in rows),
                 "start_total_ms": sorted(r[1] for r in rows),
                 "connect_and_start_ms": sorted(round(r[2], 1) for r in rows),
+            }
+        )
+    )
+
+
+@pytest.mark.bench
+@needs_haproxy
+def test_rolling_restart_stops(fleet, tmp_path):
+    """Replica r1 killed and replaced, then r2 drained: each robot's watchdog stops after the drain began, with
+    how long each lasted (until the robot's next result), and how soon each robot had moved."""
+    views = model_config(model_file()).views
+    with contextlib.ExitStack() as stack:
+        _, drained_at, runs, _ = rolling_run(fleet, views, tmp_path, stack)
+    moved = [next(e["t"] for e in run.events("moved")) - drained_at for run in runs]
+
+    def stops(begin: float, end: float) -> dict:
+        """The watchdog stops in [begin, end) and how long the longest lasted (until the robot's next result)."""
+        lasted = []
+        for run in runs:
+            results = [r["t"] for r in run.results()]
+            for stop in (e for e in run.events("watchdog") if begin <= e["at"] < end):
+                lasted.append(next((t for t in results if t > stop["at"]), end) - stop["at"])
+        return {
+            "stops": len(lasted),
+            "longest_s": max(lasted, default=0.0),
+            "over_one_deadline": sum(x > 0.3 for x in lasted),
+        }
+
+    window = 5.0  # seconds: the same length before the drain (all six robots on r2) and during it
+    print(
+        json.dumps(
+            {
+                "moved_after_s": sorted(moved),
+                "before_drain": stops(drained_at - window, drained_at),
+                "during_drain": stops(drained_at, drained_at + window),
             }
         )
     )
