@@ -1,19 +1,22 @@
 """A fleet on loopback, all real processes: two `uss-serve --replica` behind Debian's HAProxy with the
 configuration of `uss_serve.haproxy_config`. New sessions spread over the replicas; every later call on a
 session, HTTP or a WebSocket resume, reaches the replica that holds it; a replica killed with SIGKILL loses
-no robot: its clients re-create their sessions, through the balancer, on the live one."""
+no robot: its clients re-create their sessions, through the balancer, on the live one; replaced, and the
+other replica drained with SIGTERM, every robot moves to the replacement without losing its link. The
+launcher `uss-fleet` starts and stops such a fleet."""
 
 import asyncio
 import contextlib
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 import httpx
 import pytest
 from fleet_harness import HAPROXY, Balancer, Robots, image_folders
-from server_harness import ServerProcess, http_post, make_frames, model_config, model_file
+from server_harness import ServerProcess, free_port, http_post, make_frames, model_config, model_file
 from uss_client import protocol as P
 from uss_client.connection import Opening, SessionClient
 
@@ -150,3 +153,23 @@ def test_a_drained_replica_moves_its_robots_without_stopping_them(fleet, views, 
         # Moved, not lost: the link to the draining replica never dropped under the robot.
         assert not [e for e in run.events("watchdog") if e["t"] > drained_at and e["reason"].startswith("link")]
         assert not [e for e in run.events("link_down") if e["t"] > drained_at]
+
+
+@needs_haproxy
+def test_the_launcher_starts_a_fleet_and_stops_it(views, tmp_path):
+    port, base = free_port(), free_port()
+    cmd = [sys.executable, "-m", "uss_serve.fleet", "--replicas", "2", "--port", str(port), "--base-port", str(base)]
+    cmd += ["--logs", str(tmp_path), "--", "--threads", "1", "--model", str(model_file())]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("uss-fleet ready: 2 replicas"), line + proc.stdout.read()
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as client:
+            status, reply = http_post(
+                client, P.HTTP_SESSIONS, P.start_message(P.point_prompt(40, 30), _frames(views), 0)
+            )
+            assert status == 201 and reply["session_id"].split("-")[0] in ("r1", "r2")
+        assert (tmp_path / "haproxy.cfg").read_text() == render(local_replicas(2, base), f"127.0.0.1:{port}")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 0

@@ -30,11 +30,13 @@ def _json_frames(views: int) -> list:
     return [f.tolist() for f in make_frames(views, 0, (6, 8))]
 
 
-def test_schemathesis_finds_no_failure(server):
+def test_schemathesis_finds_no_failure():
     exe = shutil.which("schemathesis") or str(Path(sys.executable).with_name("schemathesis"))
-    # The seed fixes the cases, so a run that passes once passes again; --checks all is every check it has.
-    cmd = [exe, "run", f"{server.http}/openapi.json", "--checks", "all", "--seed", "1", "--no-color"]
-    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=540)
+    # Its own server with the default settings: the sessions its cases open (up to --max-sessions) stay there.
+    with ServerProcess() as server:
+        # The seed fixes the cases, so a run that passes once passes again; --checks all is every check it has.
+        cmd = [exe, "run", f"{server.http}/openapi.json", "--checks", "all", "--seed", "1", "--no-color"]
+        done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=540)
     summary = done.stdout[done.stdout.find("SUMMARY") :]
     assert done.returncode == 0, done.stdout[-6000:] + done.stderr[-2000:]
     assert "failure" not in summary and "error" not in summary.lower().replace("errors:", ""), summary

@@ -39,18 +39,19 @@ def replica_command(replica: Replica, serve_args: list[str]) -> list[str]:
     ]
 
 
-def wait_ready(replica: Replica, process: subprocess.Popen, timeout: float) -> None:
-    url = f"http://{replica.host}:{replica.port}/v2/health/ready"
+def wait_ready(name: str, host: str, port: int, process: subprocess.Popen, timeout: float) -> None:
+    """Until http://host:port/v2/health/ready answers 200 (a replica, or the balancer once a replica is up)."""
+    url = f"http://{host}:{port}/v2/health/ready"
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if process.poll() is not None:
-            raise RuntimeError(f"replica {replica.name} exited ({process.returncode}) before it was ready")
+            raise RuntimeError(f"{name} exited ({process.returncode}) before it was ready")
         try:
             with urllib.request.urlopen(url, timeout=2):
                 return
         except OSError:
             time.sleep(0.2)
-    raise RuntimeError(f"replica {replica.name} was not ready within {timeout:.0f} s")
+    raise RuntimeError(f"{name} was not ready within {timeout:.0f} s")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,10 +89,11 @@ def main(argv: list[str] | None = None) -> int:
             with (logs / f"{r.name}.log").open("w") as out:
                 processes.append(subprocess.Popen(replica_command(r, serve_args), stdout=out, stderr=subprocess.STDOUT))
         for r, proc in zip(replicas, processes, strict=True):
-            wait_ready(r, proc, args.ready_timeout)
+            wait_ready(f"replica {r.name}", r.host, r.port, proc, args.ready_timeout)
         with (logs / "haproxy.log").open("w") as out:
             balancer = subprocess.Popen([haproxy, "-db", "-f", str(config)], stdout=out, stderr=subprocess.STDOUT)
         processes.append(balancer)
+        wait_ready("haproxy", args.host, args.port, balancer, timeout=30.0)
         print(
             f"uss-fleet ready: {len(replicas)} replicas behind http://{args.host}:{args.port} "
             f"(ws://{args.host}:{args.port}/v1/stream); logs and haproxy.cfg in {logs}",
