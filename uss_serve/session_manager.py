@@ -69,6 +69,11 @@ class SessionManager:
     def count(self) -> int:
         return len(self._sessions)
 
+    @property
+    def any_busy(self) -> bool:
+        """Whether some session has an operation queued or running (a drain waits for it)."""
+        return any(session.busy for session in self._sessions.values())
+
     async def open(
         self,
         spec: PromptSpec,
@@ -83,7 +88,9 @@ class SessionManager:
                 "too_many_sessions",
                 f"the server holds its maximum of {self.settings.max_sessions} sessions; close one first",
             )
-        session = Session(self.worker, self.metrics, TrackState(self.engine, self.settings.velocity))
+        session = Session(
+            self.worker, self.metrics, TrackState(self.engine, self.settings.velocity), replica=self.settings.replica
+        )
         self._sessions[session.id] = session
         self.metrics.sessions.set(len(self._sessions))
         if bind is not None:

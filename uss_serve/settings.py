@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import ipaddress
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 from uss_serve.velocity import VelocityLimits
 
 DEFAULT_MODEL = Path(__file__).parent / "models" / "uss-tiny.onnx"
+# A replica's name is the prefix of its session ids, up to the first "-": the balancer routes on it.
+REPLICA_NAME = re.compile(r"[a-z0-9]{1,32}")
 
 
 @dataclass(frozen=True)
@@ -28,6 +31,8 @@ class Settings:
     ssl_keyfile: Path | None = None
     max_payload_bytes: int = 32 * 1024 * 1024  # largest accepted message (three raw 1280x720 frames are 8.3 MB)
     batch_max: int = 1  # >1: step up to this many sessions in one batched graph call (GPU)
+    drain_timeout: float = 10.0  # seconds a SIGTERM waits for clients to move elsewhere (0: exit at once)
+    replica: str | None = None  # this server's name behind a balancer; session ids start with "NAME-"
     velocity: VelocityLimits = VelocityLimits()
 
     def __post_init__(self) -> None:
@@ -40,6 +45,7 @@ class Settings:
             "session_idle_timeout": self.session_idle_timeout > 0,
             "max_payload_bytes": self.max_payload_bytes >= 1024,
             "batch_max": 1 <= self.batch_max <= 64,
+            "drain_timeout": self.drain_timeout >= 0,
         }
         expected = {
             "port": "in 0..65535",
@@ -48,12 +54,15 @@ class Settings:
             "session_idle_timeout": "> 0",
             "max_payload_bytes": ">= 1024",
             "batch_max": "in 1..64",
+            "drain_timeout": ">= 0",
         }
         for name, ok in checks.items():
             if not ok:
                 raise ValueError(f"{name} must be {expected[name]}, got {getattr(self, name)!r}")
         if (self.ssl_certfile is None) != (self.ssl_keyfile is None):
             raise ValueError("ssl_certfile and ssl_keyfile must be given together")
+        if self.replica is not None and not REPLICA_NAME.fullmatch(self.replica):
+            raise ValueError(f"replica must be 1-32 lowercase letters and digits, got {self.replica!r}")
         if self.token is not None and not self.token:
             raise ValueError("token must not be empty")
 
