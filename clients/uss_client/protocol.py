@@ -13,6 +13,9 @@ WebSocket /v1/stream, in order:
      client -> server  prompt     (re-prompt: new prompt + frames)        -> prompted (with a first result)
      client -> server  reset      (clear memory and plan)                 -> reset
      client -> server  close                                              -> closed
+  Any time (version 2): server -> client  move  (reason, deadline_s): the server is draining; the client opens
+     a new session on another server (through the balancer) while this connection is still served, then
+     closes this one.
   Any message may carry "id" (str or int); the reply to it echoes it. Errors come back as
   {"type": "error", "code", "message", "id"?, "seq"?}; the connection stays open unless the code is fatal.
 
@@ -30,7 +33,12 @@ from typing import Any
 
 import numpy as np
 
-PROTOCOL_VERSION = 1
+# Version 2 adds the server's `move` notice (a draining server asks its clients to open their sessions
+# elsewhere). A client says which version it speaks in the PROTOCOL_HEADER of its handshake (none: 1), and the
+# server answers in that version, so a version-1 client is served exactly as before.
+PROTOCOL_VERSION = 2
+PROTOCOL_VERSIONS = (1, 2)  # what this side speaks
+PROTOCOL_HEADER = "x-uss-protocol"
 
 # --- message types ----------------------------------------------------------------------------------------
 # client -> server
@@ -51,6 +59,7 @@ RESET_DONE = "reset"  # reply to reset: epoch
 CLOSED = "closed"
 DROPPED = "dropped"
 ERROR = "error"
+MOVE = "move"  # (version 2) unsolicited: this server is draining; open the session elsewhere within deadline_s
 
 PROMPT_TYPES = ("text", "point", "box", "mask")
 
@@ -61,6 +70,9 @@ TOKEN_ENV = "USS_SERVE_TOKEN"  # where server and clients read the bearer token:
 HTTP_SESSIONS = "/v1/sessions"  # POST start -> session
 HTTP_MODEL = "/v1/model"  # GET metadata
 SECRET_HEADER = "x-uss-session-secret"  # HTTP calls on a session carry its secret in this header
+# A WebSocket handshake that will resume a session names it here, so that a balancer can route the connection to
+# the replica that holds it (the session id's prefix up to "-", docs/FLEET.md); servers themselves ignore it.
+SESSION_HEADER = "x-uss-session-id"
 MSGPACK = "application/msgpack"
 
 # --- fields -----------------------------------------------------------------------------------------------
@@ -102,7 +114,10 @@ TIMING_FIELDS = (
 )
 
 # --- error codes -------------------------------------------------------------------------------------------
-# code -> (HTTP status, what it means). The WS transport sends the same codes in error messages.
+# code -> (HTTP status, what it means). The WS transport sends the same codes in error messages. Over HTTP, 400
+# says the request breaks the route's documented schema (/openapi.json); 422 says it fits the schema but cannot
+# be served (what JSON Schema cannot state: a box off its frame, rows of unequal length, a text over the token
+# budget, an undecodable JPEG).
 ERROR_CODES: dict[str, tuple[int, str]] = {
     "bad_message": (400, "not a msgpack/JSON map, or undecodable"),
     "bad_array": (400, "an ndarray map is malformed or has a refused dtype"),
@@ -110,13 +125,14 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "missing_field": (400, "a required field is absent"),
     "bad_field": (400, "a field has the wrong type or an out-of-range value"),
     "bad_dtype": (400, "an array has the wrong dtype"),
-    "bad_shape": (400, "an array has the wrong shape"),
-    "bad_image": (400, "a frame is not decodable JPEG / not a uint8 RGB array"),
     "bad_view": (400, "a view index is out of range"),
-    "bad_box": (400, "the box is empty or outside the image"),
-    "bad_point": (400, "the point is outside the image"),
-    "bad_mask": (400, "the mask is undecodable, of the wrong size, or empty"),
-    "bad_text": (400, "the text is empty or too long"),
+    "bad_shape": (422, "an array has the wrong shape"),
+    "bad_image": (422, "a frame is not decodable JPEG / not a uint8 RGB array"),
+    "bad_box": (422, "the box is empty or outside the image"),
+    "bad_point": (422, "the point is outside the image"),
+    "bad_mask": (422, "the mask is undecodable, of the wrong size, or empty"),
+    "bad_text": (422, "the text is empty or too long"),
+    "bad_geometry": (422, "camera intrinsics or poses the model cannot use (focal length <= 0, a non-unit quaternion)"),
     "no_session": (409, "no session is open on this connection (send start or resume first)"),
     "session_open": (409, "a session is already open on this connection"),
     "unknown_session": (404, "no such session, or the secret does not match"),
@@ -128,7 +144,7 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "busy": (429, "too many operations of this session are queued; wait for replies"),
     "unauthorized": (401, "missing or wrong bearer token"),
     "payload_too_large": (413, "the message is larger than the server's limit"),
-    "not_ready": (503, "the model is still loading or warming up"),
+    "not_ready": (503, "the model is still loading or warming up, or the server is draining (no new sessions)"),
     "not_found": (404, "no such HTTP route"),
     "method_not_allowed": (405, "the HTTP route exists but not with this method"),
     "internal": (500, "the server failed; details are in its log"),
@@ -172,8 +188,16 @@ def optional(
     return default if value is None else check_type(value, name, kinds, where)
 
 
+INT_RANGE = (-(2**63), 2**63 - 1)  # integer fields are 64-bit: msgpack carries no more, JSON is held to the same
+F32_MAX = 3.4e38  # a float32 array field's values lie within +-F32_MAX (larger ones would become inf)
+
+
 def check_type(value: Any, name: str, kinds: type | tuple[type, ...], where: str = "message") -> Any:
+    """`value` if it is one of `kinds` (bool is not an int). An integral float passes for an int and comes back as
+    one: JSON has one number type, so `1.0` and `1` are the same value there."""
     kinds = kinds if isinstance(kinds, tuple) else (kinds,)
+    if int in kinds and float not in kinds and isinstance(value, float) and value.is_integer():
+        value = int(value)
     if isinstance(value, bool) and bool not in kinds:
         ok = False
     else:
@@ -181,7 +205,24 @@ def check_type(value: Any, name: str, kinds: type | tuple[type, ...], where: str
     if not ok:
         names = " or ".join(k.__name__ for k in kinds)
         raise ProtocolError("bad_field", f"{where} field {name!r} must be {names}, got {type(value).__name__}")
+    integer_only = float not in kinds and isinstance(value, int) and not isinstance(value, bool)
+    if integer_only and not INT_RANGE[0] <= value <= INT_RANGE[1]:
+        raise ProtocolError("bad_field", f"{where} field {name!r} must fit in a signed 64-bit integer")
     return value
+
+
+def _numbers_only(value: Any, integral: bool) -> bool:
+    """True when every leaf of nested lists is a number (no bool, no str), integral ones where `integral`."""
+    stack = [value]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, list | tuple):
+            stack.extend(item)
+        elif isinstance(item, bool) or not isinstance(item, int | float):
+            return False
+        elif integral and isinstance(item, float) and not item.is_integer():
+            return False
+    return True
 
 
 def as_array(
@@ -200,9 +241,25 @@ def as_array(
     """
     dtype = np.dtype(dtype)
     if isinstance(value, list | tuple):
+        # numpy would take True, "7" and 7.5 into a uint8 array without a word; a JSON array must hold numbers
+        # of the field's kind, within its dtype's range.
+        integral = dtype.kind in "iu"
+        if not _numbers_only(value, integral):
+            kind = "integers" if integral else "numbers"
+            raise ProtocolError("bad_field", f"{where} field {name!r} must hold {kind} only")
         try:
-            arr = np.asarray(value, dtype=dtype)
-        except (TypeError, ValueError, OverflowError):
+            wide = np.asarray(value, dtype=np.float64)
+            if not np.all(np.isfinite(wide)):
+                raise ProtocolError("bad_field", f"{where} field {name!r} must be finite (no NaN or inf)")
+            low, high = (np.iinfo(dtype).min, np.iinfo(dtype).max) if integral else (-F32_MAX, F32_MAX)
+            if wide.size and not (low <= wide.min() and wide.max() <= high):
+                raise ProtocolError("bad_field", f"{where} field {name!r} must lie in {low:g}..{high:g}")
+            arr = wide.astype(dtype)
+        except ValueError as exc:
+            if "inhomogeneous" in str(exc):  # numpy's word for nested lists of unequal lengths
+                raise ProtocolError("bad_shape", f"{where} field {name!r}: rows of unequal length") from None
+            raise ProtocolError("bad_field", f"{where} field {name!r}: cannot read the list as {dtype}") from None
+        except (TypeError, OverflowError):
             raise ProtocolError("bad_field", f"{where} field {name!r}: cannot read the list as {dtype}") from None
     elif isinstance(value, np.ndarray):
         arr = value
@@ -289,6 +346,16 @@ def reset_message(request_id: str | int | None = None) -> dict[str, Any]:
 
 def close_message(request_id: str | int | None = None) -> dict[str, Any]:
     return _with_id({F_TYPE: CLOSE}, request_id)
+
+
+def negotiated_version(header: str | None) -> int:
+    """The protocol version to speak with a client that sent `header` (PROTOCOL_HEADER) on its handshake: its
+    own when this side speaks it, the newest this side speaks when the client's is newer, 1 without one."""
+    try:
+        wanted = int(header) if header else 1
+    except ValueError:
+        return 1
+    return max(v for v in PROTOCOL_VERSIONS if v <= max(wanted, 1))
 
 
 def _with_id(msg: dict[str, Any], request_id: str | int | None) -> dict[str, Any]:
