@@ -18,7 +18,8 @@ class ViewDecoder(nn.Module):
     """[S^; v^] = Dec([Q; q_pres], Z~): keys Z_f + PETR code, values Z_f (or both Z_f + code when
     cfg.petr_on_tokens); shared by all views.
 
-    Returns the view state S^ [n, q, c] and one presence logit per view [n].
+    Returns the view state S^ [n, q, c] and one presence logit per view [n] (None with
+    cfg.presence_from_tokens: the target head gives the presence, and q_pres is one more query of the state).
     Reading: q_pres is learned per view index (the paper writes q_pres^(n)).
     """
 
@@ -31,13 +32,13 @@ class ViewDecoder(nn.Module):
             DecoderLayer(cfg.dim, cfg.decoder_heads, FFN_RATIO * cfg.dim) for _ in range(cfg.decoder_layers)
         )
         self.norm = nn.LayerNorm(cfg.dim)
-        self.presence = nn.Linear(cfg.dim, 1)
+        self.presence = None if cfg.presence_from_tokens else nn.Linear(cfg.dim, 1)
         self.code_on_tokens = cfg.petr_on_tokens
 
     def forward(
         self, queries: torch.Tensor, z_fused: torch.Tensor, key_pos: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """queries [n, q, c], z_fused [n, p, c], key_pos [n, p, c] -> (S^ [n, q, c], logits [n])."""
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """queries [n, q, c], z_fused [n, p, c], key_pos [n, p, c] -> (S^ [n, q, c], logits [n] or None)."""
         n = queries.shape[0]
         presence = self.presence_query.repeat(n // self.views, 1, 1)  # [n, 1, c], view index fastest
         x = torch.cat([queries, presence], dim=1)  # [n, q + 1, c]
@@ -46,7 +47,8 @@ class ViewDecoder(nn.Module):
         for layer in self.layers:
             x = layer(x, z_fused, key_pos=key_pos)
         x = self.norm(x)
-        return x[:, : self.num_queries], self.presence(x[:, self.num_queries]).squeeze(-1)
+        state = x[:, : self.num_queries]
+        return state, None if self.presence is None else self.presence(x[:, self.num_queries]).squeeze(-1)
 
 
 class TargetHead(nn.Module):

@@ -87,6 +87,12 @@ class MobileNetV2Trunk(nn.Module):
                 blocks.append(InvertedResidual(cin, cout, stride if i == 0 else 1, expansion))
                 cin = cout
         self.features = nn.Sequential(*blocks)  # features.0 .. features.13, the checkpoint's names
+        for module in self.modules():
+            # Before the released weights are loaded (or for a seeded-random export): BatchNorm with unit
+            # statistics does not renormalise, so only fan-in scaling carries a signal through the 14 blocks
+            # (output std ~5 for unit inputs; PyTorch's default conv init leaves ~1e-5).
+            if isinstance(module, nn.Conv2d):
+                nn.init.kaiming_normal_(module.weight, mode="fan_in", nonlinearity="relu")
 
     @property
     def blocks(self) -> nn.Sequential:

@@ -114,7 +114,7 @@ class Representation(nn.Module):
         key_pos = self.petr(intrinsics, poses, geometry_valid).to(z_fused.dtype)  # [n, p, c]
         state, query_presence = self.decoder(queries, z_fused, key_pos)
         target_logits = self.target(z_fused)  # [n, p]
-        presence = self.target.presence(target_logits) if self.target.gives_presence else query_presence
+        presence = query_presence if query_presence is not None else self.target.presence(target_logits)
         return ViewOutput(state, presence, target_logits)
 
 
