@@ -201,6 +201,8 @@ class _Run:
             meta["image_encoder"] = {"weights": WHEEL_MEMBER, "sha256": WEIGHTS_SHA256, "licence": LICENCE}
         if init is not None:
             meta["init_meta"] = {k: init.meta.get(k) for k in ("trained_on", "identity", "steps")}
+            if "image_encoder" in init.meta:  # the encoder's weights came with the init: so do their origin and licence
+                meta["image_encoder"] = init.meta["image_encoder"]
         if resumed is not None:  # keep what later tools added, and what the first invocation recorded
             meta = {**resumed.meta, **{k: v for k, v in meta.items() if k not in ("init_meta", "init")}}
         return meta

@@ -130,10 +130,11 @@ def test_jpeg_and_raw_frames_give_the_same_waypoints(server, views, video, tmp_p
         assert ("JPEG q95" in opened["message"]) == (name == "jpeg")
         runs[name] = np.array([r["waypoints"] for r in results(records)])  # [steps, m, 2]
     assert runs["raw"].shape == runs["jpeg"].shape == (STEPS + 1, 10, 2)
-    # JPEG at q95 moves pixels by a level or two; the waypoints (metres) barely move, and are not equal
-    # by accident of the frames being ignored: raw runs on other frames differ by far more.
+    # JPEG at q95 moves pixels by a level or two; the waypoints (metres) move by centimetres (the ImageNet
+    # trunk's features are finer than a level), and are not equal by accident of the frames being ignored:
+    # raw runs on other frames differ by far more.
     diff = np.abs(runs["raw"] - runs["jpeg"]).max()
-    assert diff < 0.02, diff
+    assert diff < 0.1, diff
     assert np.abs(runs["raw"][1:] - runs["raw"][:-1]).max() > 5 * diff
 
 
