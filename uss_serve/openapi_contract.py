@@ -103,6 +103,15 @@ def component_schemas(views: int) -> dict[str, dict[str, Any]]:
     prompt_type = {"enum": list(P.PROMPT_TYPES)}
     return {
         "Frame": frame,
+        **_prompt_schemas(view, side),
+        **_request_schemas(views, frames, opening, timestamp),
+        **_reply_schemas(result, prompt_type),
+    }
+
+
+def _prompt_schemas(view: dict, side: dict) -> dict[str, dict[str, Any]]:
+    """The four prompt types and their union."""
+    return {
         "TextPrompt": {
             "type": "object",
             "properties": {
@@ -154,6 +163,12 @@ def component_schemas(views: int) -> dict[str, dict[str, Any]]:
             "oneOf": [_ref("TextPrompt"), _ref("PointPrompt"), _ref("BoxPrompt"), _ref("MaskPrompt")],
             "discriminator": {"propertyName": P.F_TYPE},
         },
+    }
+
+
+def _request_schemas(views: int, frames: dict, opening: dict, timestamp: dict) -> dict[str, dict[str, Any]]:
+    """What a client sends: the session's opening, its steps, a new prompt, a reset and the close."""
+    return {
         "Start": _message(
             P.START,
             {
@@ -187,6 +202,12 @@ def component_schemas(views: int) -> dict[str, dict[str, Any]]:
         "Reprompt": _message(P.PROMPT, opening, [P.F_PROMPT, P.F_FRAMES, P.F_TIMESTAMP], "a new prompt, a new epoch"),
         "Reset": _message(P.RESET, {}, [], "forget memory, plan and command; keep the prompt"),
         "Close": _message(P.CLOSE, {}, [], "end the session"),
+    }
+
+
+def _reply_schemas(result: dict, prompt_type: dict) -> dict[str, dict[str, Any]]:
+    """What the server answers, on every route, errors included."""
+    return {
         "Result": _reply(P.RESULT, result, "one step's plan and command"),
         "Dropped": _reply(
             P.DROPPED,
