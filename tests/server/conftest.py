@@ -3,6 +3,25 @@
 import subprocess
 
 import pytest
+from fleet_harness import Balancer
+from server_harness import ServerProcess, model_config, model_file
+
+from uss_serve.haproxy_config import Replica
+
+
+@pytest.fixture(scope="module")
+def views():
+    """The view count of the model the shared server serves."""
+    return model_config(model_file()).views
+
+
+@pytest.fixture()
+def fleet(tmp_path):
+    """Two replicas, r1 and r2, behind a real HAProxy: (balancer, {name: server process})."""
+    with ServerProcess("--replica", "r1") as r1, ServerProcess("--replica", "r2") as r2:
+        replicas = [Replica("r1", "127.0.0.1", r1.port), Replica("r2", "127.0.0.1", r2.port)]
+        with Balancer(replicas, tmp_path) as lb:
+            yield lb, {"r1": r1, "r2": r2}
 
 
 @pytest.fixture

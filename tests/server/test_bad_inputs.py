@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import simplejpeg
 from PIL import Image
-from server_harness import ServerProcess, WsClient, http_post, make_frames, model_config, model_file
+from server_harness import ServerProcess, WsClient, http_post, make_frames
 from uss_client import codec
 from uss_client import protocol as P
 
@@ -23,11 +23,6 @@ def server():
     """Not the shared server (conftest.py): this one has a small --max-payload-bytes."""
     with ServerProcess("--max-payload-bytes", str(LIMIT)) as srv:
         yield srv
-
-
-@pytest.fixture(scope="module")
-def views():
-    return model_config(model_file()).views
 
 
 def _frames(views, seed=0):

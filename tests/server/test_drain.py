@@ -6,18 +6,13 @@ import signal
 
 import httpx
 import pytest
-from server_harness import ServerProcess, WsClient, make_frames, model_config, model_file
+from server_harness import ServerProcess, WsClient, make_frames
 from uss_client import codec
 from uss_client import protocol as P
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 HW = (60, 80)
-
-
-@pytest.fixture(scope="module")
-def views():
-    return model_config(model_file()).views
 
 
 def _start(ws, views, seed):

@@ -15,28 +15,15 @@ from pathlib import Path
 
 import httpx
 import pytest
-from fleet_harness import HAPROXY, Balancer, Robots, image_folders
-from server_harness import ServerProcess, free_port, http_post, make_frames, model_config, model_file
+from fleet_harness import HAPROXY, Robots, image_folders
+from server_harness import ServerProcess, free_port, http_post, make_frames, model_file
 from uss_client import protocol as P
 from uss_client.connection import Opening, SessionClient
 
-from uss_serve.haproxy_config import Replica, local_replicas, render
+from uss_serve.haproxy_config import local_replicas, render
 
 ROOT = Path(__file__).resolve().parents[2]
 needs_haproxy = pytest.mark.skipif(HAPROXY is None, reason="haproxy is not installed (.ci/run installs it)")
-
-
-@pytest.fixture(scope="module")
-def views():
-    return model_config(model_file()).views
-
-
-@pytest.fixture()
-def fleet(tmp_path):
-    with ServerProcess("--replica", "r1") as r1, ServerProcess("--replica", "r2") as r2:
-        replicas = [Replica("r1", "127.0.0.1", r1.port), Replica("r2", "127.0.0.1", r2.port)]
-        with Balancer(replicas, tmp_path) as lb:
-            yield lb, {"r1": r1, "r2": r2}
 
 
 def test_the_shipped_configuration_is_the_rendered_one_and_haproxy_takes_it():

@@ -8,20 +8,9 @@ import json
 import time
 
 import pytest
-from fleet_harness import Balancer
-from server_harness import ServerProcess, model_config, model_file
+from server_harness import model_config, model_file
 from test_fleet import _opening, killed_replica_run, needs_haproxy, rolling_run
 from uss_client.connection import SessionClient
-
-from uss_serve.haproxy_config import Replica
-
-
-@pytest.fixture()
-def fleet(tmp_path):
-    with ServerProcess("--replica", "r1") as r1, ServerProcess("--replica", "r2") as r2:
-        replicas = [Replica("r1", "127.0.0.1", r1.port), Replica("r2", "127.0.0.1", r2.port)]
-        with Balancer(replicas, tmp_path) as lb:
-            yield lb, {"r1": r1, "r2": r2}
 
 
 @pytest.mark.bench

@@ -5,33 +5,14 @@ import threading
 import time
 
 import httpx
-import pytest
 from server_harness import (
     WsClient,
-    make_frames,
     metric_sample,
-    model_config,
     model_file,
     model_metadata,
 )
+from test_sessions import _frames, _start
 from uss_client import protocol as P
-
-HW = (96, 128)
-
-
-@pytest.fixture(scope="module")
-def views():
-    return model_config(model_file()).views
-
-
-def _frames(views: int, seed: int) -> list:
-    return make_frames(views, seed, HW, jpeg_views=(0,))
-
-
-def _start(ws: WsClient, views: int, prompt=None, seed: int = 0) -> dict:
-    reply = ws.request(P.start_message(prompt or P.box_prompt(20, 10, 90, 80), _frames(views, seed), 0.0))
-    assert reply["type"] == P.SESSION, reply
-    return reply
 
 
 def test_health_ready_and_metrics(server, views):

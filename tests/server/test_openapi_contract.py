@@ -9,7 +9,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from server_harness import ServerProcess, make_frames, model_config, model_file
+from server_harness import ServerProcess, make_frames
 from uss_client import protocol as P
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -19,11 +19,6 @@ ROOT = Path(__file__).resolve().parents[2]
 def server():
     with ServerProcess() as srv:
         yield srv
-
-
-@pytest.fixture(scope="module")
-def views():
-    return model_config(model_file()).views
 
 
 def _json_frames(views: int) -> list:

@@ -25,11 +25,6 @@ HW = (120, 160)  # frame (H, W) pixels; the model input is square, so the squash
 STEPS = 3
 
 
-@pytest.fixture(scope="module")
-def views():
-    return model_config(model_file()).views
-
-
 def _prompts(views: int) -> dict[str, dict]:
     last = views - 1
     return {

@@ -5,7 +5,6 @@ import threading
 import time
 
 import httpx
-import pytest
 from server_harness import (
     Reference,
     ServerProcess,
@@ -14,17 +13,10 @@ from server_harness import (
     http_post,
     make_frames,
     metric_sample,
-    model_config,
-    model_file,
 )
 from uss_client import protocol as P
 
 HW = (96, 128)
-
-
-@pytest.fixture(scope="module")
-def views():
-    return model_config(model_file()).views
 
 
 def _frames(views: int, seed: int) -> list:
