@@ -387,10 +387,14 @@ def metric_sample(text: str, name: str, labels: str = "") -> float:
 class WsClient:
     """A blocking WebSocket client speaking the protocol's msgpack (websockets' sync API)."""
 
-    def __init__(self, server: ServerProcess, token: str | None = None, read_metadata: bool = True) -> None:
+    def __init__(
+        self, server: ServerProcess, token: str | None = None, read_metadata: bool = True, protocol: int | None = None
+    ) -> None:
         from websockets.sync.client import connect
 
-        headers = {"Authorization": f"Bearer {token}"} if token else None
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        if protocol is not None:
+            headers[P.PROTOCOL_HEADER] = str(protocol)
         self.conn = connect(server.ws, additional_headers=headers, max_size=None, open_timeout=30).__enter__()
         self.metadata = self.recv() if read_metadata else None
 

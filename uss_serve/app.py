@@ -22,7 +22,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from uss_client import protocol as P
 from uss_client.protocol import ProtocolError
 
-from uss_serve import __version__, http_monitoring, http_sessions, openapi_contract, ws_stream
+from uss_serve import __version__, console, http_monitoring, http_sessions, openapi_contract, ws_stream
 from uss_serve.auth import BearerAuth
 from uss_serve.engine import Engine
 from uss_serve.errors import internal_error
@@ -58,7 +58,8 @@ def create_app(
     app.include_router(http_sessions.router)
     app.include_router(http_monitoring.router)
     app.include_router(ws_stream.router)
-    app.add_middleware(BearerAuth, token=settings.token)
+    console.install(app)
+    app.add_middleware(BearerAuth, token=settings.token, exempt=console.PREFIX)
     _add_error_handlers(app)
     openapi_contract.install(app, engine.config.views, auth=settings.token is not None)
     return app

@@ -27,15 +27,19 @@ def bearer_ok(header: str | None, token: str | None) -> bool:
 class BearerAuth:
     """Pure ASGI middleware: with a token set, every HTTP request needs `Authorization: Bearer <token>`.
 
-    WebSocket handshakes pass through: the stream handler answers them with a structured error message.
+    WebSocket handshakes pass through: the stream handler answers them with a structured error message. Paths
+    under `exempt` (the operator console) check the token themselves: a browser logs in with a cookie.
     """
 
-    def __init__(self, app: ASGIApp, token: str | None) -> None:
+    def __init__(self, app: ASGIApp, token: str | None, exempt: str | None = None) -> None:
         self.app = app
         self.token = token
+        self.exempt = exempt
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] == "http" and self.token is not None:
+        path = scope.get("path", "")
+        own_check = self.exempt is not None and (path == self.exempt or path.startswith(self.exempt + "/"))
+        if scope["type"] == "http" and self.token is not None and not own_check:
             headers = dict(scope.get("headers") or [])
             header = headers.get(b"authorization", b"").decode("latin-1")
             if not bearer_ok(header, self.token):

@@ -127,7 +127,11 @@ class InferenceWorker:
         prepared: list[tuple[_Job, Prepared]] = []
         for job in batch:
             try:
-                prepared.append((job, job.state.prepare(job.request)))
+                prep = job.state.prepare(job.request)
+                if prep.feeds is None:  # a session waiting for its target: answered without the graph
+                    job.resolve(job.state.finish_waiting(prep))
+                else:
+                    prepared.append((job, prep))
             except BaseException as exc:  # noqa: BLE001
                 job.resolve(error=exc)
         if not prepared:

@@ -97,6 +97,10 @@ def component_schemas(views: int) -> dict[str, dict[str, Any]]:
         P.R_VELOCITY: {**_numbers(3), "description": "vx m/s, vy m/s, yaw rate rad/s"},
         P.R_PLAN: {"type": "array", "items": _numbers(2)},
         P.R_FALLBACK: {"type": "boolean"},
+        P.R_HOLD: {
+            "enum": [None, P.HOLD_NO_TARGET, P.HOLD_CONSOLE_STOP],
+            "description": "why the velocity is held at zero (the operator console's Stop), or null",
+        },
         P.R_DROPPED: {"type": "integer"},
         P.R_TIMING: timing,
     }

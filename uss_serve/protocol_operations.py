@@ -60,11 +60,17 @@ class ProtocolOperations:
         return metadata_message(self.engine, self.settings, version)
 
     async def start(
-        self, msg: dict[str, Any], received: float, bind: Callable[[Session], None] | None = None
+        self,
+        msg: dict[str, Any],
+        received: float,
+        bind: Callable[[Session], None] | None = None,
+        version: int = 1,
     ) -> tuple[Session, dict[str, Any]]:
-        """start -> session: id, secret, epoch and the first step's result."""
+        """start -> session: id, secret, epoch and the first step's result. From protocol version 3 the prompt may
+        be left out: the session then waits, held at zero velocity, for a target named on the console."""
         self.require_accepting()
-        spec, request = self._parse_opening(msg, received)
+        waiting = version >= 3 and msg.get(P.F_PROMPT) is None
+        spec, request = self._parse_opening(msg, received, prompt_required=not waiting)
         intrinsics, poses = parse_geometry(msg, self.engine.config.views)
         session, result = await self.sessions.open(spec, request, intrinsics, poses, bind)
         self._observe(result)
@@ -73,14 +79,39 @@ class ProtocolOperations:
             P.F_SESSION_ID: session.id,
             P.F_SECRET: session.secret,
             P.F_EPOCH: session.epoch,
-            "prompt_type": spec.kind,
+            "prompt_type": None if spec is None else spec.kind,
             "result": result,
         }
         return session, echo_id(reply, msg)
 
     async def step(self, session: Session, msg: dict[str, Any], received: float) -> dict[str, Any]:
-        """step -> result (or dropped)."""
-        return self._observe(await session.step(parse_step(msg, self.engine.config.views, received)))
+        """step -> result (or dropped). A failure is also kept as the session's last error, for the console."""
+        try:
+            return self._observe(await session.step(parse_step(msg, self.engine.config.views, received)))
+        except ProtocolError as err:
+            session.last_error = err.to_message()
+            raise
+
+    async def console_prompt(self, session: Session, prompt: dict[str, Any]) -> dict[str, Any]:
+        """The console names the target on the frames it pinned: a new epoch, told to the robot's connection
+        (protocol version 3) with the frames and prompt, which the client re-creates its session from."""
+        cfg = self.engine.config
+        spec = parse_prompt(prompt, cfg.views, self.tokenizer, cfg.max_text_nouns)
+        result = self._observe(await session.call(lambda st: st.open_on_pinned(spec)))
+        pinned = session.state.pinned
+        notice = {
+            P.F_TYPE: P.PROMPTED,
+            P.F_BY: P.BY_CONSOLE,
+            P.F_EPOCH: session.epoch,
+            "prompt_type": spec.kind,
+            P.F_PROMPT: prompt,
+            P.F_FRAMES: list(pinned.frames),
+            P.F_TIMESTAMP: pinned.timestamp,
+        }
+        tell = getattr(session.owner, "tell", None)
+        if tell is not None and session.owner.version >= 3:
+            tell(notice)
+        return {P.F_EPOCH: session.epoch, "prompt_type": spec.kind, "result": result}
 
     async def reprompt(self, session: Session, msg: dict[str, Any], received: float) -> dict[str, Any]:
         """prompt -> prompted: the new epoch and the first step's result on the prompt's frames."""
@@ -94,15 +125,15 @@ class ProtocolOperations:
         epoch = await session.call(lambda st: st.reset())
         return echo_id({P.F_TYPE: P.RESET_DONE, P.F_EPOCH: epoch}, msg)
 
-    def _parse_opening(self, msg: dict[str, Any], received: float) -> tuple[PromptSpec, StepRequest]:
-        """The prompt and the frames of a start or prompt message."""
+    def _parse_opening(
+        self, msg: dict[str, Any], received: float, prompt_required: bool = True
+    ) -> tuple[PromptSpec | None, StepRequest]:
+        """The prompt (None when not required and absent) and the frames of a start or prompt message."""
         cfg = self.engine.config
-        spec = parse_prompt(
-            P.require(msg, P.F_PROMPT, dict, where=msg.get(P.F_TYPE, "message")),
-            cfg.views,
-            self.tokenizer,
-            cfg.max_text_nouns,
-        )
+        spec = None
+        if prompt_required:
+            prompt = P.require(msg, P.F_PROMPT, dict, where=msg.get(P.F_TYPE, "message"))
+            spec = parse_prompt(prompt, cfg.views, self.tokenizer, cfg.max_text_nouns)
         return spec, parse_step(msg, cfg.views, received, opening=True)
 
     def _observe(self, result: dict[str, Any]) -> dict[str, Any]:

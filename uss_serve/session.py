@@ -53,6 +53,8 @@ class Session:
         self.owner: object | None = None  # the WebSocket connection bound to it, if any
         self.last_active = time.monotonic()
         self.closed = False
+        self.created = time.time()  # wall clock, for the console's list
+        self.last_error: dict[str, Any] | None = None  # the last error a step of it was answered with
         self._ops: collections.deque[_Op] = collections.deque()
         self._drainer: asyncio.Task | None = None
 

@@ -69,6 +69,17 @@ class SessionManager:
     def count(self) -> int:
         return len(self._sessions)
 
+    def all(self) -> list[Session]:
+        """The open sessions, oldest first (the operator console lists them)."""
+        return list(self._sessions.values())
+
+    def find(self, session_id: str) -> Session:
+        """A session by id alone, for the operator console (which is authenticated as the operator, not a robot)."""
+        session = self._sessions.get(session_id)
+        if session is None:
+            raise ProtocolError("unknown_session", f"no session {session_id[:32]!r}")
+        return session
+
     @property
     def any_busy(self) -> bool:
         """Whether some session has an operation queued or running (a drain waits for it)."""
@@ -76,13 +87,14 @@ class SessionManager:
 
     async def open(
         self,
-        spec: PromptSpec,
+        spec: PromptSpec | None,
         request: StepRequest,
         intrinsics: np.ndarray | None,
         poses: np.ndarray | None,
         bind: Callable[[Session], None] | None = None,
     ) -> tuple[Session, dict]:
-        """Create a session and run its first step; on failure nothing is left behind."""
+        """Create a session and run its first step (no prompt: it waits for the console); on failure nothing is left
+        behind."""
         if len(self._sessions) >= self.settings.max_sessions:
             raise ProtocolError(
                 "too_many_sessions",

@@ -13,6 +13,7 @@ Robot frame: +x forward, +y left, +yaw counter-clockwise; metres, seconds, radia
 
 from __future__ import annotations
 
+import collections
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -38,11 +39,23 @@ def _ms(seconds: float) -> float:
 
 @dataclass
 class Prepared:
-    """A step ready for the graph: its feeds (batch axis of 1) and what `finish` needs."""
+    """A step ready for the graph: its feeds (batch axis of 1) and what `finish` needs. A session waiting for a
+    target has no feeds: its frames are decoded (checked, and shown on the console) but not stepped."""
 
     request: StepRequest
-    feeds: dict[str, np.ndarray]
+    feeds: dict[str, np.ndarray] | None
     timing: dict[str, float]
+
+
+@dataclass
+class Observed:
+    """The last frames a session stepped and the reply they got: what the operator console shows and prompts on."""
+
+    frames: list[np.ndarray | bytes]  # as the client sent them: uint8 [H, W, 3] or JPEG bytes
+    sizes: list[tuple[int, int]]  # (H, W) per view
+    seq: int
+    timestamp: float  # seconds, robot clock
+    reply: dict[str, Any]  # the result message
 
 
 class TrackState:
@@ -66,6 +79,15 @@ class TrackState:
         self.command: np.ndarray | None = None  # f64 [3], the last command (vx, vy m/s, yaw rate rad/s)
         self.dropped = 0
         self.steps = 0
+        # The operator console: the last stepped frames and reply, the frames a target is being drawn on, the Stop
+        # button, and the epoch a console prompt replaced (steps the client sent in it are still taken).
+        self.observed: Observed | None = None
+        self.sizes: list[tuple[int, int]] = []  # (H, W) per view of the frames last decoded
+        self.pinned: Observed | None = None
+        self.console_stop = False
+        self.adopted_epoch: int | None = None
+        self.prompt_summary: dict[str, Any] | None = None  # the prompt as the console lists it
+        self.step_times: collections.deque[float] = collections.deque(maxlen=20)  # server clock, for the FPS
 
     # --- stages ----------------------------------------------------------------------------------------
     def decode_and_preprocess(
@@ -109,9 +131,7 @@ class TrackState:
     def prepare(self, request: StepRequest) -> Prepared:
         """Checks against the session's epoch and order, then decode and preprocess. Raises ProtocolError."""
         started = time.perf_counter()
-        if self.prompt is None:
-            raise ProtocolError("no_session", "the session has no prompt yet")
-        if request.epoch is not None and request.epoch != self.epoch:
+        if request.epoch is not None and request.epoch not in (self.epoch, self.adopted_epoch):
             if request.epoch < self.epoch:
                 raise ProtocolError(
                     "stale_epoch",
@@ -129,31 +149,56 @@ class TrackState:
                 f"timestamp {request.timestamp} must be after the last step's {self.timestamp} (seconds, robot clock)",
             )
         timing = {"queue_ms": _ms(started - request.received)}
-        self.decode_and_preprocess(request.frames, timing)
+        self.sizes = self.decode_and_preprocess(request.frames, timing)
+        if self.prompt is None:  # waiting for a target: nothing to step
+            return Prepared(request, None, timing)
         return Prepared(request, self._feeds(self.prompt.tokens, self.prompt.mask), timing)
 
     def finish(self, prepared: Prepared, outputs: dict[str, np.ndarray], inference_s: float) -> dict[str, Any]:
         """Postprocess one session's slice of the step outputs (batch axis of 1) into a result message."""
         t0 = time.perf_counter()
-        request = prepared.request
         waypoints = np.asarray(outputs["waypoints"][0], np.float32)  # [m, 2] metres, robot frame, waypoint_dt apart
         logits = np.asarray(outputs["presence_logits"][0], np.float64)  # [v]
         presence = (1.0 / (1.0 + np.exp(-logits))).astype(np.float32)
         self.bank.push(outputs["frame_tokens"][0])  # [v, p, c]; push takes any layout, copies once into the ring
 
+        request = prepared.request
         dt = None if self.timestamp is None else request.timestamp - self.timestamp  # seconds since the last step
         fallback = bool(np.all(presence < PRESENCE_THRESHOLD))
-        if fallback:
-            plan = self._fallback_plan(dt)
-        else:
-            plan = waypoints
+        plan = self._fallback_plan(dt) if fallback else waypoints
         command = self._velocity(plan, dt)  # (vx, vy m/s, yaw rate rad/s)
-
+        hold = None
+        if self.console_stop:  # the model goes on stepping (memory, plan); the robot is told to stand
+            command, hold = np.zeros(3), P.HOLD_CONSOLE_STOP
         self.plan, self.command = plan, command
+        prepared.timing["inference_ms"] = _ms(inference_s)
+        return self._reply(prepared, t0, waypoints, presence, command, plan, fallback, hold)
+
+    def finish_waiting(self, prepared: Prepared) -> dict[str, Any]:
+        """The result of a step of a session with no target yet: zero velocity, held until the console names one."""
+        m, v = self.cfg.num_waypoints, self.cfg.views
+        zeros = np.zeros((m, 2), np.float32)
+        plan = np.zeros((0, 2), np.float32)
+        return self._reply(
+            prepared, time.perf_counter(), zeros, np.zeros(v, np.float32), np.zeros(3), plan, False, P.HOLD_NO_TARGET
+        )
+
+    def _reply(
+        self,
+        prepared: Prepared,
+        t0: float,
+        waypoints: np.ndarray,
+        presence: np.ndarray,
+        command: np.ndarray,
+        plan: np.ndarray,
+        fallback: bool,
+        hold: str | None,
+    ) -> dict[str, Any]:
+        """The result message of a finished step; the session's order, counters and console view move on."""
+        request = prepared.request
         self.seq, self.timestamp = request.seq, request.timestamp
         self.steps += 1
         timing = prepared.timing
-        timing["inference_ms"] = _ms(inference_s)
         timing["postprocess_ms"] = _ms(time.perf_counter() - t0)
         timing["total_ms"] = _ms(time.perf_counter() - request.received)
         reply = {
@@ -166,15 +211,20 @@ class TrackState:
             P.R_VELOCITY: command.astype(np.float32),
             P.R_PLAN: plan.astype(np.float32),
             P.R_FALLBACK: fallback,
+            P.R_HOLD: hold,
             P.R_DROPPED: self.dropped,
             P.R_TIMING: {name: timing.get(name, 0.0) for name in P.TIMING_FIELDS},
         }
+        self.observed = Observed(request.frames, self.sizes, request.seq, request.timestamp, reply)
+        self.step_times.append(time.perf_counter())
         if request.request_id is not None:
-            reply[P.F_ID] = request.request_id
+            reply = {**reply, P.F_ID: request.request_id}
         return reply
 
     def step(self, request: StepRequest) -> dict[str, Any]:
         prepared = self.prepare(request)
+        if prepared.feeds is None:
+            return self.finish_waiting(prepared)
         t0 = time.perf_counter()
         outputs = self.engine.step(prepared.feeds)
         return self.finish(prepared, outputs, time.perf_counter() - t0)
@@ -195,13 +245,14 @@ class TrackState:
     # --- opening an epoch: start and re-prompt -----------------------------------------------------------
     def open(
         self,
-        spec: PromptSpec,
+        spec: PromptSpec | None,
         request: StepRequest,
         intrinsics: np.ndarray | None = None,
         poses: np.ndarray | None = None,
         new_epoch: bool = False,
     ) -> dict[str, Any]:
         """Encode the prompt on the request's frames, clear the memory, and step those frames as the first step.
+        Without a prompt (`spec` None) the session waits for the console to name a target.
 
         Nothing of the session changes until the prompt is encoded, so a refused re-prompt (a box off the
         frame, an empty mask) leaves the session as it was.
@@ -210,19 +261,44 @@ class TrackState:
         timing = {"queue_ms": _ms(started - request.received)}
         sizes = self.decode_and_preprocess(request.frames, timing)
         t0 = time.perf_counter()
-        frame_tokens = None if spec.kind == "text" else self.unprompted_frame_tokens()
-        prompt = encode(self.engine, spec, sizes[spec.view], frame_tokens)
+        prompt = None
+        if spec is not None:
+            frame_tokens = None if spec.kind == "text" else self.unprompted_frame_tokens()
+            prompt = encode(self.engine, spec, sizes[spec.view], frame_tokens)
         prompt_s = time.perf_counter() - t0
 
-        self.prompt = prompt
+        self.prompt, self.sizes = prompt, sizes
+        self.prompt_summary = None if spec is None else describe_prompt(spec)
         if intrinsics is not None:
             self._set_geometry(intrinsics, poses, sizes)
         self._clear(new_epoch)
+        if prompt is None:
+            return self.finish_waiting(Prepared(request, None, timing))
         prepared = Prepared(request, self._feeds(prompt.tokens, prompt.mask), timing)
         t1 = time.perf_counter()
         outputs = self.engine.step(prepared.feeds)
         reply = self.finish(prepared, outputs, time.perf_counter() - t1)
         reply[P.R_TIMING]["prompt_ms"] = _ms(prompt_s)
+        return reply
+
+    def pin(self) -> Observed:
+        """Keep the last stepped frames for the console to draw a target on (they stay while newer frames step)."""
+        if self.observed is None:
+            raise ProtocolError("no_session", "the session has stepped no frames yet")
+        self.pinned = self.observed
+        return self.pinned
+
+    def open_on_pinned(self, spec: PromptSpec) -> dict[str, Any]:
+        """The console's (re-)prompt on the pinned frames: a new epoch, as a client's re-prompt would open.
+
+        The client does not know of it until its next reply, so its steps in flight carry the epoch this one
+        replaces; they are newer than the pinned frames and are taken into the new epoch (`adopted_epoch`).
+        """
+        if self.pinned is None:
+            raise ProtocolError("missing_field", "freeze the live view first: the target is drawn on frozen frames")
+        pinned, replaced = self.pinned, self.epoch
+        reply = self.open(spec, StepRequest(list(pinned.frames), pinned.timestamp, pinned.seq, None), new_epoch=True)
+        self.adopted_epoch = replaced
         return reply
 
     def unprompted_frame_tokens(self) -> np.ndarray:
@@ -244,6 +320,7 @@ class TrackState:
             self.bank.set_anchor(self.prompt.anchor)  # [p, c] into every view's anchor slot
         if new_epoch:
             self.epoch += 1
+        self.adopted_epoch = None
         self.seq, self.timestamp, self.plan, self.command, self.steps = -1, None, None, None, 0
 
     def reset(self) -> int:
@@ -258,3 +335,17 @@ class TrackState:
         self.intrinsics = (intrinsics * scale).astype(np.float32)
         self.poses = poses.astype(np.float32)
         self.geometry_valid = True
+
+
+def describe_prompt(spec: PromptSpec) -> dict[str, Any]:
+    """A prompt as the console lists it: its type and view, and its text, point or box (a mask by its area)."""
+    summary: dict[str, Any] = {"type": spec.kind, "view": spec.view}
+    if spec.text is not None:
+        summary["text"] = spec.text.text
+    elif spec.point is not None:
+        summary["point"] = [float(v) for v in spec.point]
+    elif spec.box is not None:
+        summary["box"] = [float(v) for v in spec.box]
+    elif isinstance(spec.mask, np.ndarray):
+        summary["mask_pixels"] = int(np.count_nonzero(spec.mask))
+    return summary

@@ -44,7 +44,7 @@ class StreamConnection:
         self.version = P.negotiated_version(ws.headers.get(P.PROTOCOL_HEADER))
 
     def tell(self, msg: dict[str, Any]) -> None:
-        """Send a message nobody asked for (the drain's move notice)."""
+        """Send a message nobody asked for (the drain's move notice, the console's prompted notice)."""
         self._out.put_nowait(msg)
 
     async def run(self) -> None:
@@ -157,7 +157,7 @@ class StreamConnection:
             )
 
         async def start() -> dict[str, Any]:
-            _, reply = await self.ops.start(msg, received, bind=self._bind)
+            _, reply = await self.ops.start(msg, received, bind=self._bind, version=self.version)
             return reply
 
         self._spawn(start(), msg)

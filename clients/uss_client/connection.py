@@ -60,9 +60,10 @@ class OutageTooLong(ConnectionError):
 
 @dataclass
 class Opening:
-    """What a session is opened (and re-created) from: the prompt and the frames it was given on."""
+    """What a session is opened (and re-created) from: the prompt and the frames it was given on. No prompt
+    (version 3): the session waits for the operator to name the target on the server's console."""
 
-    prompt: dict[str, Any]
+    prompt: dict[str, Any] | None
     frames: list[np.ndarray | bytes]  # wire frames, one per view
     timestamp: float  # seconds, robot clock
     intrinsics: np.ndarray | None = None  # f32 [v, 4] in frame pixels
@@ -100,8 +101,8 @@ class SessionClient:
     url: ws:// or wss:// of the server, with or without the /v1/stream path.
     reply_timeout: seconds a request waits for its reply before `step` reports "timeout".
     max_outage: seconds of failed reconnecting before `step` raises OutageTooLong (None: keep trying).
-    on_event: called with (kind, message) for "link_down", "reconnected", "resumed", "recreated", "late", "move"
-        and "moved".
+    on_event: called with (kind, message) for "link_down", "reconnected", "resumed", "recreated", "late", "move",
+        "moved" and "console_prompt".
     reconnect: False for a caller that must not go on without a reply to every step (an evaluation, see
         blocking.py): `step` then raises LinkLost when the link drops and returns a lost session as "error",
         instead of resuming or re-creating it.
@@ -293,6 +294,9 @@ class SessionClient:
                 if isinstance(msg, dict) and msg.get(P.F_TYPE) == P.MOVE and ws is self._ws:
                     self._start_move(msg)
                     continue
+                if isinstance(msg, dict) and msg.get(P.F_BY) == P.BY_CONSOLE and ws is self._ws:
+                    self._adopt_console_prompt(msg)
+                    continue
                 future = self._waiting.get(msg.get(P.F_ID)) if isinstance(msg, dict) else None
                 if future is not None and not future.done():
                     future.set_result(msg)
@@ -350,6 +354,16 @@ class SessionClient:
             f"session {old} is gone ({code}); opened session {self.session_id} from the stored first frame and "
             f"prompt ({why}); the target is the same but the model's memory starts empty",
         )
+
+    def _adopt_console_prompt(self, notice: dict[str, Any]) -> None:
+        """The operator named the target on the server's console (version 3): a re-created or moved session is
+        opened from those frames and that prompt from now on, and steps carry the new epoch."""
+        if self.opening is None or notice.get(P.F_TYPE) != P.PROMPTED:
+            return
+        o = self.opening
+        self.opening = Opening(notice[P.F_PROMPT], notice[P.F_FRAMES], notice[P.F_TIMESTAMP], o.intrinsics, o.poses)
+        self.epoch = max(self.epoch, int(notice.get(P.F_EPOCH, self.epoch)))
+        self.on_event("console_prompt", f"the console named the target ({notice.get('prompt_type')} prompt)")
 
     # --- moving off a draining server -------------------------------------------------------------------
     def _start_move(self, notice: dict[str, Any]) -> None:

@@ -1,7 +1,8 @@
 """The robot's control loop, and the replay of a recorded run.
 
 `drive`: connect, check the model's views against the source, open the session on the first frames with
-the operator's prompt, then once per control period read the newest frames, send them, and hand the reply's
+the operator's prompt (or with none: the server holds the robot still until a target is named on its console),
+then once per control period read the newest frames, send them, and hand the reply's
 velocity to the watchdog (which clamps it, executes it while fresh and stops the robot otherwise). One step
 is in flight at a time; a step that takes longer than the period is followed at once by a fresh frame, never
 by the frames that waited meanwhile.
@@ -52,7 +53,7 @@ async def drive(
     source: FrameSource,
     encoder: FrameEncoder,
     watchdog: Watchdog,
-    prompt: dict[str, Any],
+    prompt: dict[str, Any] | None,
     runlog: RunLog,
     limits: DriveLimits,
     recorder: Recorder | None = None,
@@ -68,18 +69,19 @@ async def drive(
 
     metadata = client.metadata or await client.connect()
     check_views(metadata, source)
+    if prompt is None and metadata.get("protocol_version", 1) < 3:
+        raise ValueError("the server speaks protocol version < 3: it has no console to name the target on")
     first, wire = await read()
-    check_prompt(prompt, [f.shape[:2] for f in first.frames])
+    if prompt is not None:
+        check_prompt(prompt, [f.shape[:2] for f in first.frames])
     opening = Opening(prompt, wire, first.timestamp, source.intrinsics, source.poses)
     sent = time.perf_counter()
     reply = await client.open(opening)
     rtt_ms = (time.perf_counter() - sent) * 1000.0
     result = reply["result"]
     told = watchdog.feed(*np.asarray(result[P.R_VELOCITY], np.float64), first.captured)
-    runlog.event(
-        "session",
-        f"opened session {client.session_id} ({reply.get('prompt_type')} prompt, frames as {encoder.description})",
-    )
+    kind = f"{reply.get('prompt_type')} prompt" if prompt is not None else "waiting for a target named on the console"
+    runlog.event("session", f"opened session {client.session_id} ({kind}, frames as {encoder.description})")
     runlog.step("result", 0, client.session_id, result, rtt_ms, told)
     if recorder is not None:
         recorder.write(
@@ -112,7 +114,7 @@ async def drive(
         except EndOfStream as end:
             runlog.event("end", str(end))
             break
-        recreated = client.recreated
+        recreated, opening = client.recreated, client.opening
         outcome = await client.step(wire, shot.timestamp)
         steps += 1
         told = None
@@ -129,10 +131,12 @@ async def drive(
                     f"{errors} steps in a row failed, the last with {outcome.note}",
                 )
         if recorder is not None:
-            if client.recreated != recreated:
+            # A re-created session, or a target named on the console, replays as a session opened afresh.
+            if client.recreated != recreated or client.opening is not opening:
+                opening = client.opening
                 recorder.write(
                     "start",
-                    prompt=prompt,
+                    prompt=opening.prompt,
                     frames=opening.frames,
                     timestamp=opening.timestamp,
                     intrinsics=opening.intrinsics,

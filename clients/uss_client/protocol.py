@@ -16,6 +16,9 @@ WebSocket /v1/stream, in order:
   Any time (version 2): server -> client  move  (reason, deadline_s): the server is draining; the client opens
      a new session on another server (through the balancer) while this connection is still served, then
      closes this one.
+  Any time (version 3): server -> client  prompted  (by: "console", epoch, prompt_type, prompt, frames,
+     timestamp): the operator named a new target on the server's console, on those frames; a client keeps them
+     as the opening it re-creates the session from.
   Any message may carry "id" (str or int); the reply to it echoes it. Errors come back as
   {"type": "error", "code", "message", "id"?, "seq"?}; the connection stays open unless the code is fatal.
 
@@ -34,10 +37,12 @@ from typing import Any
 import numpy as np
 
 # Version 2 adds the server's `move` notice (a draining server asks its clients to open their sessions
-# elsewhere). A client says which version it speaks in the PROTOCOL_HEADER of its handshake (none: 1), and the
-# server answers in that version, so a version-1 client is served exactly as before.
-PROTOCOL_VERSION = 2
-PROTOCOL_VERSIONS = (1, 2)  # what this side speaks
+# elsewhere). Version 3 adds a start without a prompt (the session waits, held at zero velocity, until a target
+# is named on the server's operator console) and the server's unasked `prompted` notice when the console names
+# or changes the target. A client says which version it speaks in the PROTOCOL_HEADER of its handshake (none: 1),
+# and the server answers in that version, so an older client is served exactly as before.
+PROTOCOL_VERSION = 3
+PROTOCOL_VERSIONS = (1, 2, 3)  # what this side speaks
 PROTOCOL_HEADER = "x-uss-protocol"
 
 # --- message types ----------------------------------------------------------------------------------------
@@ -60,6 +65,8 @@ CLOSED = "closed"
 DROPPED = "dropped"
 ERROR = "error"
 MOVE = "move"  # (version 2) unsolicited: this server is draining; open the session elsewhere within deadline_s
+# PROMPTED is also (version 3) unsolicited, with F_BY = BY_CONSOLE: the console named the target on `frames`.
+BY_CONSOLE = "console"
 
 PROMPT_TYPES = ("text", "point", "box", "mask")
 
@@ -88,6 +95,7 @@ F_POSES = "poses"  # f32 [v, 7] camera-in-robot (x, y, z m, qw, qx, qy, qz)
 F_TIMESTAMP = "timestamp"  # float seconds on the robot's monotonic clock, when the frames were captured
 F_SEQ = "seq"  # int, strictly increasing per session within an epoch
 F_EPOCH = "epoch"  # int, bumped by reset and re-prompt; late frames of an older epoch fail as stale_epoch
+F_BY = "by"  # who sent an unasked prompted notice (BY_CONSOLE)
 # prompt fields
 P_TEXT = "text"
 P_POINT = "point"  # [x, y] pixels of the prompted view's frame
@@ -102,6 +110,9 @@ R_PLAN = "plan"  # f32 [k, 2], the plan the velocity came from (= waypoints unle
 R_FALLBACK = "fallback"  # bool, True when every view's presence < 0.5 and the previous plan was used
 R_DROPPED = "dropped"  # int, frames of this session dropped so far (latest-frame-wins)
 R_TIMING = "server_timing"  # {name: milliseconds}, see TIMING_FIELDS
+R_HOLD = "hold"  # None, or why the velocity is held at zero: HOLD_NO_TARGET or HOLD_CONSOLE_STOP
+HOLD_NO_TARGET = "no_target"  # (version 3) the session was started without a prompt and waits for the console
+HOLD_CONSOLE_STOP = "console_stop"  # the operator pressed Stop on the console; the model still steps
 
 # --- timing (milliseconds, measured on the server's clock only) --------------------------------------------
 TIMING_FIELDS = (
@@ -302,15 +313,20 @@ def mask_prompt(mask: np.ndarray | bytes, view: int = 0) -> dict[str, Any]:
 
 
 def start_message(
-    prompt: dict[str, Any],
+    prompt: dict[str, Any] | None,
     frames: Sequence[np.ndarray | bytes],
     timestamp: float,
     intrinsics: np.ndarray | None = None,
     poses: np.ndarray | None = None,
     request_id: str | int | None = None,
 ) -> dict[str, Any]:
-    """Open a session. The frames are the ones the prompt was given on, and also the session's first step."""
-    msg: dict[str, Any] = {F_TYPE: START, F_PROMPT: prompt, F_FRAMES: list(frames), F_TIMESTAMP: float(timestamp)}
+    """Open a session. The frames are the ones the prompt was given on, and also the session's first step.
+
+    Without a prompt (version 3) the session waits, held at zero velocity, for a target named on the console.
+    """
+    msg: dict[str, Any] = {F_TYPE: START, F_FRAMES: list(frames), F_TIMESTAMP: float(timestamp)}
+    if prompt is not None:
+        msg[F_PROMPT] = prompt
     if intrinsics is not None:
         msg[F_INTRINSICS] = np.asarray(intrinsics, dtype=np.float32)
     if poses is not None:

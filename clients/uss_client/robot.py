@@ -3,6 +3,7 @@
     uss-robot --server ws://HOST:8000 --source realsense --box 210,80,330,400 --controller unitree \\
               --network-interface eth0
     uss-robot --server ws://HOST:8000 --source video --input front.mp4 --text "the man in the red jacket"
+    uss-robot --server ws://HOST:8000 --source realsense --prompt-from console   # name the target on the console
     uss-robot --server ws://HOST:8000 --replay run.ussrec
 
 Safety first: every command passes the watchdog (watchdog.py), which clamps it to --max-* and stops the robot
@@ -94,7 +95,14 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--sim-views", type=int, default=3, help="simulated cameras (front, left, right)")
     sim.add_argument("--sim-prompt", choices=P.PROMPT_TYPES, help="take the episode's own prompt of this type")
 
-    pr = p.add_argument_group("prompt (exactly one, given on the first frame)")
+    pr = p.add_argument_group("prompt (exactly one, given on the first frame; or --prompt-from console)")
+    pr.add_argument(
+        "--prompt-from",
+        choices=("command-line", "console"),
+        default="command-line",
+        help="console: start with no target and hold the robot still until the operator names one on the "
+        "server's console (http://SERVER/console: click, box, paint or text on the live view)",
+    )
     pr.add_argument("--text", help='language prompt, e.g. "the woman in the blue jacket"')
     pr.add_argument("--point", metavar="X,Y", help="a click on the target, pixels")
     pr.add_argument("--box", metavar="X1,Y1,X2,Y2", help="a box around the target, pixels (top-left, bottom-right)")
@@ -211,7 +219,11 @@ def check_args(args: argparse.Namespace) -> None:
         )
 
 
-def _prompt(args: argparse.Namespace, rig: Rig | None) -> dict:
+def _prompt(args: argparse.Namespace, rig: Rig | None) -> dict | None:
+    if args.prompt_from == "console":
+        if any((args.text, args.point, args.box, args.mask, args.sim_prompt)):
+            raise ValueError("--prompt-from console takes the target from the console: give no other prompt")
+        return None
     if args.sim_prompt:
         if rig is None:
             raise ValueError("--sim-prompt takes the prompt from the simulated episode: use it with --source sim")
