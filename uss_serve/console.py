@@ -91,7 +91,8 @@ def check_access(request: Request) -> None:
 def _check_post(request: Request) -> None:
     check_access(request)
     if request.headers.get(CSRF_HEADER) != "1":
-        raise ConsoleDenied(ProtocolError("unauthorized", f"console requests that change anything need {CSRF_HEADER}: 1"))
+        err = ProtocolError("unauthorized", f"console requests that change anything need {CSRF_HEADER}: 1")
+        raise ConsoleDenied(err)
 
 
 def _error(err: ProtocolError) -> JSONResponse:

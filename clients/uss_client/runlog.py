@@ -3,7 +3,7 @@ robot was told; events (link down, resumed, re-created, watchdog stops); a summa
 
 Lines go to the console (one per step, or every `every` steps) and, with a path, to a JSON-lines file:
     {"kind": "step", "t": monotonic s, "seq", "epoch", "timestamp", "session", "outcome", "rtt_ms", "server_timing",
-     "waypoints", "presence", "velocity" (the server's), "told" (clamped and executed, or null), "fallback"}
+     "waypoints", "presence", "velocity" (the server's), "told" (clamped and executed, or null), "fallback", "hold"}
     {"kind": "event", "t", "event", "message"}
     {"kind": "summary", ...}
 Round trips are measured on the client's clock only (never by subtracting two machines' clocks).
@@ -96,6 +96,7 @@ class RunLog:
             "velocity": reply.get("velocity"),
             "told": told,
             "fallback": reply.get("fallback"),
+            "hold": reply.get("hold"),  # why the server holds the robot at zero (protocol version 3), or None
             "dropped": reply.get("dropped"),
             "note": note,
         }
@@ -108,7 +109,8 @@ class RunLog:
                 self._say(
                     f"seq {seq:5d}  rtt {rtt_ms:6.1f} ms  server {timing.get('total_ms', 0):6.1f} ms "
                     f"(infer {timing.get('inference_ms', 0):5.1f})  presence {presence.max(initial=0):.2f}"
-                    f"{'  FALLBACK' if reply.get('fallback') else ''}  -> {cmd}"
+                    f"{'  FALLBACK' if reply.get('fallback') else ''}"
+                    f"{'  HELD (' + reply['hold'] + ')' if reply.get('hold') else ''}  -> {cmd}"
                 )
             else:
                 self._say(f"seq {seq}  {outcome}: {note}")

@@ -203,3 +203,52 @@ def test_ctrl_c_stops_the_robot(server, views, video, tmp_path):
     assert "interrupted" in events
     stop = [r for r in records if r["kind"] == "event" and r["event"] == "watchdog"][-1]
     assert stop["reason"] == "close" and stop["t"] >= results(records)[-1]["t"]
+
+
+def test_a_target_named_on_the_console_is_recorded_and_replays(server, views, video, tmp_path, capsys):
+    """--prompt-from console: the robot waits at zero velocity, the console names a box, the client takes it
+    (a record's second start), and the replay reproduces every reply, before and after."""
+    import threading
+
+    import httpx
+
+    api = server.http + "/console/api/sessions"
+    known = {s["id"] for s in httpx.get(api).json()["sessions"]}
+    named = {}
+
+    def operator() -> None:  # what a person on the console does, over its JSON API
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not named:
+            mine = [s for s in httpx.get(api).json()["sessions"] if s["id"] not in known and s["steps"] >= 4]
+            if mine:
+                headers = {"x-uss-console": "1"}
+                httpx.post(f"{api}/{mine[0]['id']}/freeze", headers=headers)
+                box = {"type": "box", "box": list(map(float, BOX)), "view": 0}
+                named.update(httpx.post(f"{api}/{mine[0]['id']}/prompt", json=box, headers=headers).json())
+            time.sleep(0.05)
+
+    thread = threading.Thread(target=operator)
+    thread.start()
+    record, log = tmp_path / "run.ussrec", tmp_path / "log.jsonl"
+    flags = ["--steps", "40", "--rate", "20", "--print-every", "0", "--reply-timeout", "10", "--loop"]
+    argv = ["--server", server.ws, *video_args(video, views), "--prompt-from", "console", *flags]
+    rc = main([*argv, "--log-file", str(log), "--record", str(record)])
+    thread.join()
+    assert rc == 0 and named["epoch"] == 1, named
+    steps = results(read_log(log))
+    waiting = [r for r in steps if r["hold"] == P.HOLD_NO_TARGET]
+    assert waiting and all(r["told"] == [0.0, 0.0, 0.0] for r in waiting)
+    assert steps[-1]["epoch"] == 1 and steps[-1]["hold"] is None
+    starts = [r for r in read_records(record) if r["record"] == "start"]
+    assert [s["prompt"] for s in starts] == [None, P.box_prompt(*BOX)]
+    capsys.readouterr()
+
+    rc = main(["--server", server.ws, "--replay", str(record), "--print-every", "0"])
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rc == 0 and report["sessions"] == 2 and report["mismatched"] == 0, report
+
+
+def test_a_console_prompt_and_a_command_line_prompt_do_not_mix(capsys):
+    argv = ["--server", "ws://127.0.0.1:9", "--source", "images", "--input", ".", "--prompt-from", "console"]
+    assert main([*argv, "--box", "1,2,3,4"]) == 2
+    assert "--prompt-from console takes the target from the console" in capsys.readouterr().err
