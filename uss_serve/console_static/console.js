@@ -83,6 +83,7 @@ function card(s) {
 // --- one session --------------------------------------------------------------------------------------------------
 function openSession(id) {
   current = id;
+  history.replaceState(null, "", `#${id}`); // a link to this session's view
   frozen = drawing = null;
   lastSeq = -1;
   $("list").hidden = true;
@@ -94,6 +95,7 @@ function openSession(id) {
 
 function closeSession() {
   current = null;
+  history.replaceState(null, "", location.pathname);
   $("session").hidden = true;
   $("list").hidden = false;
   schedule();
@@ -353,4 +355,5 @@ document.querySelectorAll('input[name="tool"]').forEach((r) => r.addEventListene
 $("stop").addEventListener("click", () => post(`${API}/${current}/stop`).then(refreshSession, (e) => status(e.message)));
 $("release").addEventListener("click", () => post(`${API}/${current}/release`).then(refreshSession,
   (e) => status(e.message)));
-schedule();
+if (location.hash.length > 1) openSession(decodeURIComponent(location.hash.slice(1)));
+else schedule();
