@@ -64,6 +64,7 @@ def session_brief(session: Session) -> dict[str, Any]:
         "steps": st.steps,
         "fps": _fps(st.step_times),
         "server_ms": reply[P.R_TIMING]["total_ms"] if reply else None,
+        "round_trip_ms": st.client_rtt_ms,
         "presence": _floats(reply[P.R_PRESENCE]) if reply else None,
         "hold": reply[P.R_HOLD] if reply else None,
         "last_error": session.last_error,

@@ -199,6 +199,11 @@ def _request_schemas(views: int, frames: dict, opening: dict, timestamp: dict) -
                 P.F_TIMESTAMP: timestamp,
                 P.F_SEQ: {**INTEGER, "description": "grows within an epoch (409 out_of_order otherwise)"},
                 P.F_EPOCH: {**INTEGER, "description": "the session's epoch (409 stale_epoch if older)"},
+                P.F_LAST_RTT: {
+                    "type": "number",
+                    "minimum": 0,
+                    "description": "optional: the client's round trip of its previous step, milliseconds",
+                },
             },
             [P.F_FRAMES, P.F_TIMESTAMP, P.F_SEQ, P.F_EPOCH],
             "frames in, a command out",

@@ -33,6 +33,7 @@ class StepRequest:
     epoch: int | None  # None for start / re-prompt (they open the epoch)
     received: float = field(default_factory=time.perf_counter)  # server clock, for queue_ms / total_ms
     request_id: Any = None
+    last_rtt_ms: float | None = None  # the client's round trip of its previous step, for the console
 
 
 def jpeg_size(data: bytes) -> tuple[int, int] | None:
@@ -104,7 +105,10 @@ def parse_step(msg: dict[str, Any], views: int, received: float, opening: bool =
     else:
         seq = require(msg, P.F_SEQ, int, where=where)
         epoch = require(msg, P.F_EPOCH, int, where=where)
-    return StepRequest(frames, timestamp, seq, epoch, received, msg.get(P.F_ID))
+    rtt = P.optional(msg, P.F_LAST_RTT, (int, float), where=where)
+    if rtt is not None and not (math.isfinite(rtt) and rtt >= 0):
+        raise ProtocolError("bad_field", f"{where} field {P.F_LAST_RTT!r} must be finite milliseconds >= 0, got {rtt}")
+    return StepRequest(frames, timestamp, seq, epoch, received, msg.get(P.F_ID), None if rtt is None else float(rtt))
 
 
 def parse_geometry(msg: dict[str, Any], views: int) -> tuple[np.ndarray | None, np.ndarray | None]:

@@ -87,6 +87,7 @@ class TrackState:
         self.console_stop = False
         self.adopted_epoch: int | None = None
         self.prompt_summary: dict[str, Any] | None = None  # the prompt as the console lists it
+        self.client_rtt_ms: float | None = None  # the robot's own round trip, as its last step reported it
         self.step_times: collections.deque[float] = collections.deque(maxlen=20)  # server clock, for the FPS
 
     # --- stages ----------------------------------------------------------------------------------------
@@ -216,6 +217,8 @@ class TrackState:
             P.R_TIMING: {name: timing.get(name, 0.0) for name in P.TIMING_FIELDS},
         }
         self.observed = Observed(request.frames, self.sizes, request.seq, request.timestamp, reply)
+        if request.last_rtt_ms is not None:
+            self.client_rtt_ms = request.last_rtt_ms
         self.step_times.append(time.perf_counter())
         if request.request_id is not None:
             reply = {**reply, P.F_ID: request.request_id}

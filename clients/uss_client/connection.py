@@ -139,6 +139,7 @@ class SessionClient:
         self.recreated = 0
         self.moves = 0  # sessions moved to another server because the one they were on was draining
         self.late_replies = 0
+        self.last_rtt_ms: float | None = None  # of the last step answered with a result; sent with the next step
         self._move: asyncio.Task | None = None  # opening the session elsewhere, after a move notice
         self._ws = None
         self._lost: str | None = None  # why the link went down, until it is recovered
@@ -218,7 +219,7 @@ class SessionClient:
         seq = self.seq
         started = time.perf_counter()
         try:
-            reply = await self._request(P.step_message(frames, timestamp, seq, self.epoch))
+            reply = await self._request(P.step_message(frames, timestamp, seq, self.epoch, last_rtt_ms=self.last_rtt_ms))
         except TimeoutError:
             return StepOutcome("timeout", seq=seq, note=f"no reply within {self.reply_timeout:g} s")
         except LinkLost as exc:
@@ -229,6 +230,7 @@ class SessionClient:
         rtt_ms = (time.perf_counter() - started) * 1000.0
         kind = reply.get(P.F_TYPE)
         if kind == P.RESULT:
+            self.last_rtt_ms = round(rtt_ms, 3)
             self.epoch = reply.get(P.F_EPOCH, self.epoch)
             return StepOutcome("result", reply, rtt_ms, seq)
         if kind == P.DROPPED:

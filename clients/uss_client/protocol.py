@@ -96,6 +96,7 @@ F_TIMESTAMP = "timestamp"  # float seconds on the robot's monotonic clock, when 
 F_SEQ = "seq"  # int, strictly increasing per session within an epoch
 F_EPOCH = "epoch"  # int, bumped by reset and re-prompt; late frames of an older epoch fail as stale_epoch
 F_BY = "by"  # who sent an unasked prompted notice (BY_CONSOLE)
+F_LAST_RTT = "last_rtt_ms"  # optional in a step: the client's round trip of its previous step (shown on the console)
 # prompt fields
 P_TEXT = "text"
 P_POINT = "point"  # [x, y] pixels of the prompted view's frame
@@ -335,12 +336,17 @@ def start_message(
 
 
 def step_message(
-    frames: Sequence[np.ndarray | bytes], timestamp: float, seq: int, epoch: int, request_id: str | int | None = None
+    frames: Sequence[np.ndarray | bytes],
+    timestamp: float,
+    seq: int,
+    epoch: int,
+    request_id: str | int | None = None,
+    last_rtt_ms: float | None = None,
 ) -> dict[str, Any]:
-    return _with_id(
-        {F_TYPE: STEP, F_FRAMES: list(frames), F_TIMESTAMP: float(timestamp), F_SEQ: int(seq), F_EPOCH: int(epoch)},
-        request_id,
-    )
+    msg = {F_TYPE: STEP, F_FRAMES: list(frames), F_TIMESTAMP: float(timestamp), F_SEQ: int(seq), F_EPOCH: int(epoch)}
+    if last_rtt_ms is not None:
+        msg[F_LAST_RTT] = float(last_rtt_ms)
+    return _with_id(msg, request_id)
 
 
 def prompt_message(

@@ -30,12 +30,15 @@ def test_a_session_started_without_a_prompt_waits_at_zero_velocity(server, views
     with WsClient(server, protocol=3) as ws:
         start = _waiting(ws, views)
         assert start["result"][P.R_HOLD] == P.HOLD_NO_TARGET
-        step = ws.request(P.step_message(_frames(views, 1), 0.1, 1, 0))
+        step = ws.request(P.step_message(_frames(views, 1), 0.1, 1, 0, last_rtt_ms=12.5))
         assert step["type"] == P.RESULT and step[P.R_HOLD] == P.HOLD_NO_TARGET
         assert np.all(np.asarray(step[P.R_VELOCITY]) == 0) and len(step[P.R_PLAN]) == 0
         listed = httpx.get(server.http + CONSOLE_API).json()["sessions"]
         mine = next(s for s in listed if s["id"] == start["session_id"])
         assert mine["waiting"] and mine["prompt"] is None and mine["steps"] == 2
+        assert mine["round_trip_ms"] == 12.5  # the robot's own round trip, as its step reported it
+        bad = ws.request(P.step_message(_frames(views, 2), 0.2, 2, 0, last_rtt_ms=-1.0))
+        assert bad["type"] == P.ERROR and bad["code"] == "bad_field" and "last_rtt_ms" in bad["message"]
 
 
 def test_an_older_client_must_still_give_a_prompt(server, views):

@@ -72,7 +72,8 @@ function card(s) {
   const meta = document.createElement("div");
   meta.className = "meta";
   meta.innerHTML = `<b>${s.id}</b> <span class="badge ${cls}">${label}</span><br>` +
-    `${describePrompt(s.prompt)}<br>${s.fps.toFixed(1)} FPS · server ${s.server_ms ?? "–"} ms · ` +
+    `${describePrompt(s.prompt)}<br>${s.fps.toFixed(1)} FPS · round trip ${s.round_trip_ms ?? "–"} ms · ` +
+    `server ${s.server_ms ?? "–"} ms · ` +
     `${s.connected ? "connected" : "link down"}<br>presence ${fmt(s.presence)}` +
     (s.last_error ? `<br><span class="error">${s.last_error.code}: ${s.last_error.message}</span>` : "");
   el.append(img, meta);
@@ -138,7 +139,7 @@ async function refreshSession() {
   $("fallback").textContent = r ? String(r.fallback) : "–";
   $("rate").textContent = `${s.steps} / ${s.fps.toFixed(1)}`;
   $("timing").textContent = r ? `total ${r.timing.total_ms} ms (decode ${r.timing.decode_ms}, inference ` +
-    `${r.timing.inference_ms})` : "–";
+    `${r.timing.inference_ms}); robot's round trip ${s.round_trip_ms ?? "–"} ms` : "–";
   $("dropped").textContent = r ? r.dropped : "–";
   $("last-error").textContent = s.last_error ? `${s.last_error.code}: ${s.last_error.message}` : "none";
   s.views.forEach((v, i) => {
