@@ -219,7 +219,8 @@ class SessionClient:
         seq = self.seq
         started = time.perf_counter()
         try:
-            reply = await self._request(P.step_message(frames, timestamp, seq, self.epoch, last_rtt_ms=self.last_rtt_ms))
+            msg = P.step_message(frames, timestamp, seq, self.epoch, last_rtt_ms=self.last_rtt_ms)
+            reply = await self._request(msg)
         except TimeoutError:
             return StepOutcome("timeout", seq=seq, note=f"no reply within {self.reply_timeout:g} s")
         except LinkLost as exc:
