@@ -6,6 +6,7 @@ import base64
 import io
 
 import httpx
+import pytest
 import numpy as np
 from PIL import Image
 from server_harness import ServerProcess, WsClient, make_frames
@@ -138,3 +139,27 @@ def test_with_a_token_the_console_needs_it():
             assert browser.get(CONSOLE_API).status_code == 200
             assert 'id="session-cards"' in browser.get("/console").text
         assert httpx.get(srv.http + P.HTTP_MODEL).status_code == 401  # the robot API still wants the bearer header
+
+
+def _own_address() -> str | None:
+    """An address of this machine other than loopback (None when it has none)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.connect(("10.255.255.255", 1))  # no packet is sent: this only picks the outgoing interface
+        except OSError:
+            return None
+        address = s.getsockname()[0]
+    return None if address.startswith("127.") else address
+
+
+def test_without_a_token_the_console_exists_only_on_loopback():
+    address = _own_address()
+    if address is None:
+        pytest.skip("this machine has no address but loopback")
+    with ServerProcess("--host", "0.0.0.0") as srv:
+        assert httpx.get(f"http://127.0.0.1:{srv.port}/console").status_code == 200
+        remote = httpx.get(f"http://{address}:{srv.port}/console/api/sessions")
+        assert remote.status_code == 404 and remote.json()["code"] == "not_found"
+        assert httpx.get(f"http://{address}:{srv.port}/v2/health/live").status_code == 200  # the robot API is there
