@@ -6,8 +6,8 @@ import base64
 import io
 
 import httpx
-import pytest
 import numpy as np
+import pytest
 from PIL import Image
 from server_harness import ServerProcess, WsClient, make_frames
 from uss_client import protocol as P
