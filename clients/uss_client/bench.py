@@ -7,14 +7,21 @@ For every (transport, prompt type): K sessions step as fast as their replies com
 warm-up; then the same model and frames run in-process through ONNX Runtime, in a process of the server
 package's when it is installed here (bench_baseline.py), so the report gives the server's overhead as a ratio.
 Writes bench.json, bench.md and bench.png to --out, and prints the Markdown table. Latency is the client's
-clock; the phase breakdown is the server's `server_timing`. Exit status: 0 measured, 2 bad arguments or no
-server, 3 every run failed.
+clock; the phase breakdown is the server's `server_timing`.
+
+    uss-bench --server http://127.0.0.1:8000 --rate 10 --streams 4 --jpeg          # a fleet of 4 robots
+    uss-bench --server http://127.0.0.1:8000 --rate 10 --find-capacity --jpeg      # how many robots it holds
+
+With --rate (or --find-capacity) the robots are open-loop instead: each sends frames at the control rate on its
+own schedule over WebSocket, newest frame wins (bench_fleet.py), and the report gives each robot's achieved
+rate, round trip, drops and deadline misses; --find-capacity searches for the most robots the server holds
+(bench_capacity.py). Writes fleet.json, fleet.md and fleet.png. Exit status: 0 measured, 2 bad arguments or
+no server, 3 every run failed.
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
 import sys
 import threading
@@ -22,14 +29,16 @@ import time
 from pathlib import Path
 from typing import Any
 
+from uss_client import bench_fleet_report as fleet_report
 from uss_client import protocol as P
 from uss_client.bench_baseline import BaselineUnavailable, InProcessBaseline
-from uss_client.bench_load import bench_prompt, encode_sets, run_http, run_ws, synthetic_frames
-from uss_client.bench_report import goals, machine, markdown, ratios, summarise_baseline, summarise_run, write_outputs
+from uss_client.bench_fleet_mode import FLEET_PROMPT, FLEET_RATE_HZ, is_fleet, run_fleet_bench
+from uss_client.bench_load import bench_prompt, run_http, run_ws
+from uss_client.bench_report import goals, markdown, ratios, summarise_baseline, summarise_run, write_outputs
+from uss_client.bench_target import load_after, open_target, report_head
 from uss_client.cli_format import HelpFormatter
-from uss_client.connection import stream_url
-from uss_client.http_client import HttpSessionClient, http_base
-from uss_client.jpeg import JpegEncoder, JpegUnavailable
+from uss_client.jpeg import JpegUnavailable
+from uss_client.watchdog import DEFAULT_DEADLINE_S
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,9 +52,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--server", required=True, help="http://HOST:PORT (or ws://) of a running uss-serve")
     # The environment's token is read after parsing, never as the default: --help would print it.
     p.add_argument("--token", default=None, help=f"bearer token (default: ${P.TOKEN_ENV})")
-    p.add_argument("--prompt", default="all", choices=(*P.PROMPT_TYPES, "all"), help="prompt type(s) to measure")
-    p.add_argument("--transport", default="both", choices=("http", "ws", "both"), help="transport(s) to measure")
-    p.add_argument("--streams", type=int, default=1, help="concurrent robot sessions (K)")
+    p.add_argument(
+        "--prompt",
+        default=None,
+        choices=(*P.PROMPT_TYPES, "all"),
+        help=f"prompt type(s) to measure (default: all; with --rate: {FLEET_PROMPT}, one type per fleet)",
+    )
+    p.add_argument(
+        "--transport",
+        default=None,
+        choices=("http", "ws", "both"),
+        help="transport(s) to measure (default: both; --rate and --find-capacity drive WebSocket only)",
+    )
+    p.add_argument(
+        "--streams",
+        type=int,
+        default=None,
+        help="concurrent robot sessions K (default 1; with --find-capacity the most robots tried, default the "
+        "server's --max-sessions)",
+    )
     p.add_argument("--seconds", type=float, default=10.0, help="measured seconds (at least) per run")
     p.add_argument("--warmup", type=float, default=2.0, help="seconds stepped before each window opens")
     p.add_argument(
@@ -78,19 +103,45 @@ def build_parser() -> argparse.ArgumentParser:
         help="ONNX Runtime threads of the baseline (default: the usable cores, as uss-serve's default)",
     )
     p.add_argument("--no-baseline", action="store_true", help="skip the in-process baseline")
-    p.add_argument("--out", type=Path, default=Path("bench-results"), help="folder for bench.json/.md/.png")
+    p.add_argument(
+        "--out", type=Path, default=Path("bench-results"), help="folder for bench.json/.md/.png (fleet.* with --rate)"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    fleet = p.add_argument_group(
+        "fleet (robots open-loop at the control rate, over WebSocket; the in-process baseline and --rounds do "
+        "not apply)"
+    )
+    fleet.add_argument(
+        "--rate",
+        type=float,
+        default=None,
+        help=f"each robot sends a frame every 1/HZ s on its own staggered schedule; a frame that falls due while "
+        f"a reply is outstanding waits, and is dropped if a newer one comes first (default with --find-capacity: "
+        f"{FLEET_RATE_HZ:g})",
+        metavar="HZ",
+    )
+    fleet.add_argument(
+        "--find-capacity",
+        action="store_true",
+        help="trials of 1, 2, 4, ... robots, then bisection: the most robots held at --rate (no errors, no "
+        "deadline misses, round trip p99 <= --max-p99-ms, every robot >= 90%% of the rate)",
+    )
+    fleet.add_argument(
+        "--deadline",
+        type=float,
+        default=DEFAULT_DEADLINE_S,
+        help="seconds a reply may come after its frame's capture before the robot's watchdog would stop it",
+    )
+    fleet.add_argument(
+        "--max-p99-ms", type=float, default=None, help="round-trip p99 a held fleet stays under (default: the deadline)"
+    )
+    fleet.add_argument(
+        "--capacity-budget",
+        type=float,
+        default=300.0,
+        help="seconds --find-capacity may take; it stops before a trial that would overrun them",
+    )
     return p
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"--size must be WxH in pixels, e.g. 640x480, got {text!r}") from None
-    if not (1 <= w <= 4096 and 1 <= h <= 4096):
-        raise ValueError(f"--size sides must be in 1..4096 pixels, got {text!r}")
-    return w, h
 
 
 class Progress:
@@ -155,35 +206,19 @@ class _Phase:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    size = parse_size(args.size)
+    """The FPS benchmark's report (run_fleet_bench's, with --rate or --find-capacity)."""
+    if is_fleet(args):
+        return run_fleet_bench(args)
+    args.streams = 1 if args.streams is None else args.streams
     for name in ("streams", "rounds", "min_steps"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if not args.seconds > 0 or args.warmup < 0:
         raise ValueError(f"--seconds must be > 0 and --warmup >= 0, got {args.seconds} and {args.warmup}")
-    http_base(args.server)  # checks the URL
-    base = args.server.replace("ws://", "http://").replace("wss://", "https://").split(P.WS_PATH)[0]
-    ws_url = stream_url(base)
-    metadata = HttpSessionClient(base, args.token, timeout=10).metadata()
-    views = args.views or metadata["views"]
-    if views != metadata["views"]:
-        raise ValueError(f"--views {views}: the server's model takes {metadata['views']} views per step")
-    model = {**metadata["model"], "input_size": metadata["input_size"]}
-    prompts = list(P.PROMPT_TYPES) if args.prompt == "all" else [args.prompt]
-    transports = ["http", "ws"] if args.transport == "both" else [args.transport]
-    jpeg = JpegEncoder(args.jpeg_quality) if args.jpeg else None
-    frames = encode_sets(synthetic_frames(views, size), jpeg)  # the baseline process makes the same ones
-
-    started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
-    host = machine()
-    print(
-        f"uss-bench: machine {host.get('cpu')}, {host.get('cores_usable', host.get('cores'))} usable cores, "
-        f"load {host.get('load_average')}; model {model['file']} (config {model['config']}"
-        f"{', UNTRAINED' if model.get('untrained') else ''}), {views} views at {metadata['input_size']} px; "
-        f"server {base}",
-        file=sys.stderr,
-        flush=True,
-    )
+    target = open_target(args)
+    prompts = list(P.PROMPT_TYPES) if args.prompt in (None, "all") else [args.prompt]
+    transports = ["http", "ws"] if args.transport in (None, "both") else [args.transport]
+    size, views, jpeg, frames = target.size, target.views, target.jpeg, target.frames
 
     baseline_obj, reason = None, None
     if args.no_baseline:
@@ -191,7 +226,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     else:
         try:
             baseline_obj = InProcessBaseline(
-                metadata["model"], views, size, jpeg.quality if jpeg else None, args.model, args.threads
+                target.metadata["model"], views, size, jpeg.quality if jpeg else None, args.model, args.threads
             )
         except BaselineUnavailable as exc:
             reason = str(exc)
@@ -212,7 +247,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     name = f"{transport} {kind}" + (f" (round {r + 1}/{args.rounds})" if args.rounds > 1 else "")
                     with progress.phase(name, per_run):
                         load = run_ws if transport == "ws" else run_http
-                        url = ws_url if transport == "ws" else base
+                        url = target.ws_url if transport == "ws" else target.base
                         got, seconds = load(
                             url, args.token, prompt, frames, args.streams, args.warmup, args.seconds, args.min_steps
                         )
@@ -238,12 +273,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "runs": [summarise_baseline(k, base_results[k]) for k in prompts],
         }
     return {
-        "created": started,
-        "command": ["uss-bench", *sys.argv[1:]] if args.argv is None else ["uss-bench", *args.argv],
-        "machine": host,
-        "server": base,
-        "model": model,
-        "views": views,
+        **report_head(args, target),
         "settings": {
             "streams": args.streams,
             "seconds": args.seconds,
@@ -258,7 +288,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "baseline": baseline,
         "ratios": ratios(runs, baseline),
         "goals": goals(runs, baseline),
-        "load_average_after": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "load_average_after": load_after(),
     }
 
 
@@ -274,12 +304,15 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, P.ProtocolError) as exc:
         print(f"uss-bench: error: cannot reach the server at {args.server}: {exc}", file=sys.stderr)
         return 2
-    written = write_outputs(report, args.out)
-    print(markdown(report))
+    fleet = is_fleet(args)
+    written = (fleet_report.write_outputs if fleet else write_outputs)(report, args.out)
+    print((fleet_report.markdown if fleet else markdown)(report))
     print(
         f"uss-bench: wrote {', '.join(written.values())}" + (f"; plot {report['plot']}" if "plot" in report else ""),
         file=sys.stderr,
     )
+    if fleet:
+        return 0 if any(t["results"] for t in report["trials"]) else 3
     return 0 if any(r["steps"] for r in report["runs"]) else 3
 
 

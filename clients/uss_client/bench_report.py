@@ -21,7 +21,7 @@ GOAL_TEXT_GAP = 0.05  # text FPS within 5 % of the spatial prompts' mean
 GOAL_BASELINE_RATIO = 0.9  # WebSocket throughput over the in-process baseline
 
 
-def _pct(values: list[float]) -> dict[str, float | None]:
+def percentiles(values: list[float]) -> dict[str, float | None]:
     if not values:
         return {"p50": None, "p90": None, "p99": None, "mean": None}
     arr = np.asarray(values, np.float64)
@@ -50,7 +50,7 @@ def summarise_run(
         "steps": steps,
         "fps": round(fps, 3),  # all streams together
         "fps_per_stream": round(fps / concurrent, 3),
-        "latency_ms": _pct(latencies),
+        "latency_ms": percentiles(latencies),
         "server_timing_mean_ms": phases,
         "dropped": sum(s.dropped for s in streams),
         "server_dropped": sum(s.server_dropped for s in streams),
@@ -68,7 +68,7 @@ def summarise_baseline(prompt: str, results: list[dict[str, Any]]) -> dict[str, 
         "steps": steps,
         "seconds": round(seconds, 3),
         "fps": round(steps / seconds, 3) if seconds > 0 else 0.0,
-        "latency_ms": _pct([x for r in results for x in r["latencies_ms"]]),
+        "latency_ms": percentiles([x for r in results for x in r["latencies_ms"]]),
     }
 
 
@@ -153,7 +153,7 @@ def ratios(runs: list[dict[str, Any]], baseline: dict[str, Any]) -> dict[str, fl
 # --- outputs ------------------------------------------------------------------------------------------------------
 
 
-def _f(value: Any, digits: int = 1) -> str:
+def fmt(value: Any, digits: int = 1) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
 
@@ -180,9 +180,9 @@ def markdown(report: dict[str, Any]) -> str:
         t, lat = r["server_timing_mean_ms"], r["latency_ms"]
         ratio = report["ratios"].get(f"{r['transport']}/{r['prompt']}")
         lines.append(
-            f"| {r['prompt']} | {r['transport']} | {_f(r['fps'])} | {_f(r['fps_per_stream'])} | {_f(lat['p50'])} "
-            f"| {_f(lat['p90'])} | {_f(lat['p99'])} | {_f(t['total_ms'])} | {_f(t['inference_ms'])} "
-            f"| {_f(t['decode_ms'])} | {_f(t['preprocess_ms'])} | {_f(t['queue_ms'])} | {r['dropped']} "
+            f"| {r['prompt']} | {r['transport']} | {fmt(r['fps'])} | {fmt(r['fps_per_stream'])} | {fmt(lat['p50'])} "
+            f"| {fmt(lat['p90'])} | {fmt(lat['p99'])} | {fmt(t['total_ms'])} | {fmt(t['inference_ms'])} "
+            f"| {fmt(t['decode_ms'])} | {fmt(t['preprocess_ms'])} | {fmt(t['queue_ms'])} | {r['dropped']} "
             f"| {'-' if ratio is None else f'{ratio:.2f}x'} |"
         )
     b = report["baseline"]
@@ -197,7 +197,9 @@ def markdown(report: dict[str, Any]) -> str:
         ]
         for r in b["runs"]:
             lat = r["latency_ms"]
-            lines.append(f"| {r['prompt']} | {_f(r['fps'])} | {_f(lat['p50'])} | {_f(lat['p90'])} | {_f(lat['p99'])} |")
+            lines.append(
+                f"| {r['prompt']} | {fmt(r['fps'])} | {fmt(lat['p50'])} | {fmt(lat['p90'])} | {fmt(lat['p99'])} |"
+            )
     else:
         lines.append(f"In-process baseline not run: {b.get('reason')}")
     lines += ["", "Goals (set for the embedded default model on two CPU cores with 3 views):", ""]

@@ -37,7 +37,7 @@ from uss_client.prompting import build_prompt, parse_floats
 from uss_client.recording import Recorder, RecordError, read_records
 from uss_client.runlog import RunLog
 from uss_client.sources import FrameSource, ImageFolderSource, RealSenseSource, VideoSource
-from uss_client.watchdog import Watchdog
+from uss_client.watchdog import DEFAULT_DEADLINE_S, Watchdog
 
 EXIT_OK, EXIT_MISMATCH, EXIT_SETUP, EXIT_LINK, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
@@ -113,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument(
         "--deadline",
         type=float,
-        default=0.3,
+        default=DEFAULT_DEADLINE_S,
         help="seconds a command stays valid after its frames were captured; then the robot stops",
     )
     ctl.add_argument("--max-forward", type=float, default=lim.max_forward, help="m/s")

@@ -25,6 +25,8 @@ from uss_client.controllers import CommandLimits, Controller
 
 log = logging.getLogger("uss_robot")
 
+DEFAULT_DEADLINE_S = 0.3  # seconds a command stays fresh after its frames were captured (uss-robot --deadline)
+
 
 @dataclass(frozen=True)
 class StopEvent:
@@ -45,7 +47,7 @@ class Watchdog:
         self,
         controller: Controller,
         limits: CommandLimits,
-        deadline: float = 0.3,
+        deadline: float = DEFAULT_DEADLINE_S,
         period: float | None = None,
         on_stop: Callable[[StopEvent], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
