@@ -33,6 +33,7 @@ from uss_client import bench_fleet_report as fleet_report
 from uss_client import protocol as P
 from uss_client.bench_baseline import BaselineUnavailable, InProcessBaseline
 from uss_client.bench_fleet_mode import FLEET_PROMPT, FLEET_RATE_HZ, is_fleet, run_fleet_bench
+from uss_client.bench_fleet_report import HOLD_RATE_FRACTION
 from uss_client.bench_load import bench_prompt, run_http, run_ws
 from uss_client.bench_report import goals, markdown, ratios, summarise_baseline, summarise_run, write_outputs
 from uss_client.bench_target import load_after, open_target, report_head
@@ -46,7 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="uss-bench",
         description="Measure uss-serve: FPS per prompt type over HTTP and WebSocket for K concurrent robot "
         "sessions, client-side latency percentiles, the server's phase breakdown, dropped frames, and the "
-        "same model in-process as the baseline.",
+        "same model in-process as the baseline. With --rate: K robots open-loop at the control rate (each "
+        "robot's achieved rate, round trip, drops and deadline misses); with --find-capacity: the most robots one "
+        "server holds at that rate.",
         formatter_class=HelpFormatter,
     )
     p.add_argument("--server", required=True, help="http://HOST:PORT (or ws://) of a running uss-serve")
@@ -71,7 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="concurrent robot sessions K (default 1; with --find-capacity the most robots tried, default the "
         "server's --max-sessions)",
     )
-    p.add_argument("--seconds", type=float, default=10.0, help="measured seconds (at least) per run")
+    p.add_argument(
+        "--seconds", type=float, default=10.0, help="measured seconds (at least) per run (per trial with --rate)"
+    )
     p.add_argument("--warmup", type=float, default=2.0, help="seconds stepped before each window opens")
     p.add_argument(
         "--min-steps",
@@ -124,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--find-capacity",
         action="store_true",
         help="trials of 1, 2, 4, ... robots, then bisection: the most robots held at --rate (no errors, no "
-        "deadline misses, round trip p99 <= --max-p99-ms, every robot >= 90%% of the rate)",
+        f"deadline misses, round trip p99 <= --max-p99-ms, every robot >= {HOLD_RATE_FRACTION * 100:g}%% of the rate)",
     )
     fleet.add_argument(
         "--deadline",

@@ -232,13 +232,13 @@ def plot(report: dict[str, Any], path: Path) -> str | None:
     ax2.set_xlabel("robots (x: not held)")
     ax2.set_ylabel("round trip, client clock (ms)")
     ax2.set_title("Round trip")
-    ax2.legend(loc="upper left", fontsize=8)
+    ax2.legend(loc="best", fontsize=8)
     for ax in (ax1, ax2):
         ax.set_xticks(k)
     cap = report.get("capacity")
     fig.suptitle(
         f"uss-bench fleet: {report['model'].get('file')} ({report['model'].get('config')}), {report['views']} views, "
-        f"{report['machine'].get('cpu')}" + (f"; capacity {cap['robots']} robots" if cap else ""),
+        f"{report['machine'].get('cpu')}" + (f"; capacity {cap['robots']} robot(s)" if cap else ""),
         fontsize=9,
     )
     fig.tight_layout()

@@ -25,6 +25,10 @@ from uss_client.jpeg import JpegEncoder
 
 DISTINCT_FRAMES = 8  # frame sets cycled through (JPEG decode cost depends on content)
 TEXT_PROMPT = "the person in the red shirt"
+# How long a request waits for its reply before its stream gives up: a bound, not a figure. A start encodes the
+# prompt and steps once, behind the previous session's last step: on two CPU cores the paper config's start
+# takes about a minute.
+REPLY_TIMEOUT_S = 300.0
 
 
 # --- inputs ---------------------------------------------------------------------------------------------------
@@ -149,7 +153,7 @@ async def _ws_stream(
     url: str, token: str | None, prompt: dict, frames: list, window: Window, index: int, ready: Callable[[int], None]
 ) -> StreamStats:
     stats = StreamStats()
-    client = SessionClient(url, token, reply_timeout=60.0, max_outage=5.0)
+    client = SessionClient(url, token, reply_timeout=REPLY_TIMEOUT_S, max_outage=5.0)
     try:
         await client.open(Opening(prompt, frames[0], time.monotonic()))
         ready(index)
@@ -216,7 +220,7 @@ def run_http(
 
     def stream(index: int) -> None:
         stats = results[index]
-        client = HttpSessionClient(url, token, timeout=60.0)
+        client = HttpSessionClient(url, token, timeout=REPLY_TIMEOUT_S)
         try:
             try:
                 client.start(prompt, frames[0], time.monotonic())
