@@ -3,12 +3,12 @@ capacity goal, and the fleet.json / fleet.md / fleet.png outputs (in the style o
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from uss_client import bench_report
 from uss_client.bench_capacity import AT_LIMIT, BRACKETED, OUT_OF_TIME
 from uss_client.bench_fleet import FleetRun, RobotStats
 from uss_client.bench_report import fmt, percentiles
@@ -248,13 +248,5 @@ def plot(report: dict[str, Any], path: Path) -> str | None:
 
 
 def write_outputs(report: dict[str, Any], out: Path) -> dict[str, str]:
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"json": out / "fleet.json", "markdown": out / "fleet.md", "png": out / "fleet.png"}
-    paths["json"].write_text(json.dumps(report, indent=1) + "\n")
-    paths["markdown"].write_text(markdown(report))
-    why = plot(report, paths["png"])
-    written = {k: str(v) for k, v in paths.items()}
-    if why is not None:
-        del written["png"]
-        report["plot"] = f"not written: {why}"
-    return written
+    """fleet.json, fleet.md and fleet.png in `out`."""
+    return bench_report.write_outputs(report, out, "fleet", markdown, plot)

@@ -257,12 +257,15 @@ def plot(report: dict[str, Any], path: Path) -> str | None:
     return None
 
 
-def write_outputs(report: dict[str, Any], out: Path) -> dict[str, str]:
+def write_outputs(
+    report: dict[str, Any], out: Path, stem: str = "bench", render_markdown=None, render_plot=None
+) -> dict[str, str]:
+    """STEM.json, STEM.md and STEM.png in `out` (the plot is left out, and said so, when it cannot be drawn)."""
     out.mkdir(parents=True, exist_ok=True)
-    paths = {"json": out / "bench.json", "markdown": out / "bench.md", "png": out / "bench.png"}
+    paths = {"json": out / f"{stem}.json", "markdown": out / f"{stem}.md", "png": out / f"{stem}.png"}
     paths["json"].write_text(json.dumps(report, indent=1) + "\n")
-    paths["markdown"].write_text(markdown(report))
-    why = plot(report, paths["png"])
+    paths["markdown"].write_text((render_markdown or markdown)(report))
+    why = (render_plot or plot)(report, paths["png"])
     written = {k: str(v) for k, v in paths.items()}
     if why is not None:
         del written["png"]
