@@ -22,7 +22,7 @@ use half::f16;
 use ndarray::ArrayView3;
 
 use crate::error::{ensure_finite, shape_str, CoreError, Result};
-use crate::jpeg::decode_jpeg_into;
+use crate::jpeg::{decode_jpeg_covering, decode_jpeg_into};
 use crate::threads::for_each_chunk;
 
 /// Largest accepted side, in pixels, of an input frame or of the model input (fast_image_resize uses u32
@@ -155,7 +155,16 @@ impl Preprocess {
         check_views("jpegs", jpegs.len())?;
         self.check_out(out.len(), jpegs.len())?;
         self.run_views("jpegs", out, |i, source| {
-            let size = decode_jpeg_into(&format!("jpegs[{i}]"), jpegs[i], source)?;
+            let arg = format!("jpegs[{i}]");
+            let size = match self.resample {
+                // The antialiased resize only averages, so a DCT-scaled decode that still covers the
+                // model input loses nothing it would keep; the interpolating resize samples pixels, so it
+                // gets the full-size frame it was matched against.
+                Resample::Antialiased => {
+                    decode_jpeg_covering(&arg, jpegs[i], (self.height, self.width), source)?
+                }
+                Resample::Interpolated => decode_jpeg_into(&arg, jpegs[i], source)?,
+            };
             Ok(Loaded::InSource(size))
         })
     }
