@@ -88,9 +88,10 @@ pub(crate) struct BitReader<'a> {
     invented: u32, // zero bytes fed past a marker or the end of the data since the last restart
 }
 
+/// The error of a scan whose blocks run past its data.
 pub(crate) const DATA_ENDS_EARLY: &str =
-    "the entropy-coded data ends before the last block of the scan \
-     (a truncated stream, or a frame header claiming more pixels than the data holds)";
+    "the scan ends before its last block (its entropy-coded data \
+     runs out: a truncated stream, or a frame header claiming more pixels than the data holds)";
 
 impl<'a> BitReader<'a> {
     pub fn new(data: &'a [u8]) -> Self {

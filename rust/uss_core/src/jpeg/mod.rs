@@ -18,6 +18,7 @@ use ndarray::Array3;
 use zune_core::bytestream::ZCursor;
 use zune_core::colorspace::ColorSpace;
 use zune_core::options::DecoderOptions;
+use zune_jpeg::errors::DecodeErrors;
 use zune_jpeg::JpegDecoder;
 
 use crate::error::{CoreError, Result};
@@ -30,8 +31,8 @@ pub(crate) fn decode_jpeg_into(
     data: &[u8],
     out: &mut Vec<u8>,
 ) -> Result<(usize, usize)> {
-    Survey::read(arg, data)?;
-    decode_full_size(arg, data, out)
+    let survey = Survey::read(arg, data)?;
+    decode_full_size(arg, data, &survey, out)
 }
 
 /// Decode `data` into `out` at the smallest DCT scale (1/1, 1/2, 1/4, 1/8) whose output still covers
@@ -50,7 +51,7 @@ pub(crate) fn decode_jpeg_covering(
             return scaled::decode(arg, data, &survey, &plan, out);
         }
     }
-    decode_full_size(arg, data, out)
+    decode_full_size(arg, data, &survey, out)
 }
 
 /// The largest s in {8, 4, 2, 1} with s * cover <= size on both axes (Pillow's `Image.draft` rule), so
@@ -63,14 +64,40 @@ pub(crate) fn dct_scale(
     [8, 4, 2].into_iter().find(|&s| s <= fit).unwrap_or(1)
 }
 
-fn decode_full_size(arg: &str, data: &[u8], out: &mut Vec<u8>) -> Result<(usize, usize)> {
+/// What follows a single scan handed to zune-jpeg: eight 0xFF data bytes (stuffed as FF 00), all one
+/// bits, which covers its 64-bit look-ahead. No Huffman code is all ones, so a block that reads into them
+/// fails to decode.
+const SCAN_PADDING: [u8; 16] = [
+    0xFF, 0x00, 0xFF, 0x00, 0xFF, 0x00, 0xFF, 0x00, 0xFF, 0x00, 0xFF, 0x00, 0xFF, 0x00, 0xFF, 0x00,
+];
+
+fn decode_full_size(
+    arg: &str,
+    data: &[u8],
+    survey: &Survey,
+    out: &mut Vec<u8>,
+) -> Result<(usize, usize)> {
+    // zune-jpeg feeds zero bits past a marker, so a scan that ends early but is followed by an EOI
+    // marker would decode into garbage. A single-scan sequential frame is therefore handed over cut at
+    // the end of its scan, with one-bit padding and no EOI: blocks that run past the data read the
+    // padding, which no code matches, or meet the end of the buffer; strict mode refuses both. A stream
+    // cut inside its scan gets the same padding, where zune-jpeg alone would decode the bits left in its
+    // buffer and zeros after them.
+    let padded;
+    let stream = match survey.scans.as_slice() {
+        [scan] if survey.frame.coding != survey::Coding::Progressive => {
+            padded = [&data[..scan.data.end], &SCAN_PADDING].concat();
+            padded.as_slice()
+        }
+        _ => data,
+    };
     // Strict: a truncated or corrupt stream is an error, not a frame half filled with grey.
     let options = DecoderOptions::default()
         .jpeg_set_out_colorspace(ColorSpace::RGB)
         .set_strict_mode(true)
         .set_max_width(MAX_SIDE)
         .set_max_height(MAX_SIDE);
-    let mut decoder = JpegDecoder::new_with_options(ZCursor::new(data), options);
+    let mut decoder = JpegDecoder::new_with_options(ZCursor::new(stream), options);
     decoder
         .decode_headers()
         .map_err(|e| CoreError::decode(arg, e.to_string().trim()))?;
@@ -84,9 +111,17 @@ fn decode_full_size(arg: &str, data: &[u8], out: &mut Vec<u8>) -> Result<(usize,
         ));
     }
     out.resize(height * width * 3, 0);
-    decoder
-        .decode_into(out)
-        .map_err(|e| CoreError::decode(arg, e.to_string().trim()))?;
+    decoder.decode_into(out).map_err(|e| match e {
+        // Out of data, or (with the padding above) sixteen one bits where a code should be: the blocks
+        // ran past the scan.
+        DecodeErrors::ExhaustedData | DecodeErrors::FormatStatic("Premature end of buffer") => {
+            CoreError::decode(arg, huffman::DATA_ENDS_EARLY)
+        }
+        DecodeErrors::HuffmanDecode(message) if message.contains("0xFFFF") => {
+            CoreError::decode(arg, huffman::DATA_ENDS_EARLY)
+        }
+        other => CoreError::decode(arg, other.to_string().trim()),
+    })?;
     Ok((height, width))
 }
 

@@ -230,33 +230,27 @@ fn decode_block(
         if reader.bits() < 32 {
             reader.refill()?;
         }
-        if let Some((run, value)) = reader.fast_coefficient(&channel.ac) {
-            k += run;
-            if k > 63 {
-                return Err("a coefficient run past the end of its block (corrupt data)");
+        let (run, value) = match reader.fast_coefficient(&channel.ac) {
+            Some(coefficient) => coefficient,
+            None => {
+                let symbol = reader.symbol(&channel.ac)?;
+                let (run, size) = (usize::from(symbol >> 4), u32::from(symbol & 15));
+                if size == 0 {
+                    if run != 15 {
+                        break; // end of block
+                    }
+                    k += 16; // sixteen zeros
+                    continue;
+                }
+                (run, reader.value(size))
             }
-            let natural = ZIGZAG[k];
-            coef[natural] = value as f32 * channel.quant[k];
-            rows |= 1 << (natural >> 3);
-            columns |= 1 << (natural & 7);
-            k += 1;
-            continue;
-        }
-        let symbol = reader.symbol(&channel.ac)?;
-        let (run, size) = (usize::from(symbol >> 4), u32::from(symbol & 15));
-        if size == 0 {
-            if run != 15 {
-                break; // end of block
-            }
-            k += 16; // sixteen zeros
-            continue;
-        }
+        };
         k += run;
         if k > 63 {
             return Err("a coefficient run past the end of its block (corrupt data)");
         }
         let natural = ZIGZAG[k];
-        coef[natural] = reader.value(size) as f32 * channel.quant[k];
+        coef[natural] = value as f32 * channel.quant[k];
         rows |= 1 << (natural >> 3);
         columns |= 1 << (natural & 7);
         k += 1;

@@ -122,10 +122,10 @@ impl Survey {
                 return Err(CoreError::decode(
                     arg,
                     format!(
-                        "scan {i} holds {} bytes of entropy-coded data, fewer than the {needed} that \
-                         its {blocks} blocks need at the least: the data ends before the last block of \
-                         the {}x{} frame its header claims",
-                        scan.data_bytes, frame.width, frame.height
+                        "scan {i} ends before its last block: the frame header claims {}x{} pixels, \
+                         whose {blocks} blocks need at least {needed} bytes of entropy-coded data, and \
+                         the scan holds {}",
+                        frame.width, frame.height, scan.data_bytes
                     ),
                 ));
             }
