@@ -117,7 +117,7 @@ fn decode_full_size(
         DecodeErrors::ExhaustedData | DecodeErrors::FormatStatic("Premature end of buffer") => {
             CoreError::decode(arg, huffman::DATA_ENDS_EARLY)
         }
-        DecodeErrors::HuffmanDecode(message) if message.contains("0xFFFF") => {
+        DecodeErrors::Format(message) if message.starts_with("Bad Huffman Code 0xFFFF,") => {
             CoreError::decode(arg, huffman::DATA_ENDS_EARLY)
         }
         other => CoreError::decode(arg, other.to_string().trim()),
@@ -140,6 +140,207 @@ pub fn decode_jpeg(data: &[u8]) -> Result<Array3<u8>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// 50x38 fixtures of one frame (testdata/make.py writes them).
+    const FIXTURES: [(&str, &[u8]); 7] = [
+        ("444", include_bytes!("testdata/444.jpg")),
+        ("422", include_bytes!("testdata/422.jpg")),
+        ("420", include_bytes!("testdata/420.jpg")),
+        ("gray", include_bytes!("testdata/gray.jpg")),
+        ("progressive", include_bytes!("testdata/progressive.jpg")),
+        ("420_cv", include_bytes!("testdata/420_cv.jpg")),
+        (
+            "420_cv_restarts",
+            include_bytes!("testdata/420_cv_restarts.jpg"),
+        ),
+    ];
+    const SIZE: (usize, usize) = (38, 50);
+
+    fn fixture(name: &str) -> &'static [u8] {
+        FIXTURES.iter().find(|(n, _)| *n == name).unwrap().1
+    }
+
+    fn full(data: &[u8]) -> Result<(Vec<u8>, (usize, usize))> {
+        let mut out = Vec::new();
+        decode_jpeg_into("data", data, &mut out).map(|size| (out, size))
+    }
+
+    fn covering(data: &[u8], cover: (usize, usize)) -> Result<(Vec<u8>, (usize, usize))> {
+        let mut out = Vec::new();
+        decode_jpeg_covering("data", data, cover, &mut out).map(|size| (out, size))
+    }
+
+    /// |scaled - mean of the s x s full-size pixels it stands for| over the output pixels whose block lies
+    /// inside the frame: (mean, max) in levels.
+    fn diff_to_block_means(scaled: &[u8], full: &[u8], s: usize) -> (f64, f64) {
+        let (h, w) = SIZE;
+        let width = w.div_ceil(s);
+        let (mut sum, mut max, mut n) = (0.0, 0f64, 0);
+        for y in 0..h / s {
+            for x in 0..w / s {
+                for c in 0..3 {
+                    let mean: f64 = (0..s * s)
+                        .map(|i| full[((y * s + i / s) * w + x * s + i % s) * 3 + c] as f64)
+                        .sum::<f64>()
+                        / (s * s) as f64;
+                    let d = (scaled[(y * width + x) * 3 + c] as f64 - mean).abs();
+                    (sum, max, n) = (sum + d, max.max(d), n + 1);
+                }
+            }
+        }
+        (sum / n as f64, max)
+    }
+
+    #[test]
+    fn the_scale_is_the_largest_that_still_covers_both_axes() {
+        assert_eq!(dct_scale((480, 640), (128, 128)), 2); // 240 rows still cover 128; 120 would not
+        assert_eq!(dct_scale((479, 641), (128, 128)), 2);
+        assert_eq!(dct_scale((720, 1280), (128, 128)), 4);
+        assert_eq!(dct_scale((1080, 1920), (128, 128)), 8);
+        assert_eq!(dct_scale((1080, 1920), (128, 1000)), 1); // one axis decides
+        assert_eq!(dct_scale((240, 320), (128, 128)), 1); // already small: full size
+        assert_eq!(dct_scale((1020, 1020), (128, 128)), 4); // Pillow's draft rule: 1020 // 128 = 7
+    }
+
+    #[test]
+    fn scaled_decodes_are_the_block_means_of_the_full_decode() {
+        // 4:4:4 and grayscale: the means up to the two decoders' rounding (zune-jpeg's integer IDCT
+        // rounds each full-size pixel). Subsampled chroma differs by design: zune-jpeg upsamples it with
+        // a triangle filter, the scaled decode averages it in the DCT domain, so colour edges differ
+        // (the Python tests hold both subsamplings to libjpeg-turbo's scaled decode instead).
+        for (name, mean_tol, max_tol) in [
+            ("444", 1.0, 3.0),
+            ("gray", 1.0, 3.0),
+            ("420", 2.0, 40.0),
+            ("422", 2.0, 40.0),
+        ] {
+            let data = fixture(name);
+            let (reference, _) = full(data).unwrap();
+            for s in [2, 4, 8] {
+                let (scaled, size) = covering(data, (SIZE.0 / s, SIZE.1 / s)).unwrap();
+                assert_eq!(
+                    size,
+                    (SIZE.0.div_ceil(s), SIZE.1.div_ceil(s)),
+                    "{name} 1/{s}"
+                );
+                let (mean, max) = diff_to_block_means(&scaled, &reference, s);
+                assert!(
+                    mean <= mean_tol && max <= max_tol,
+                    "{name} 1/{s}: mean {mean}, max {max}"
+                );
+            }
+        }
+        let (gray, _) = covering(fixture("gray"), (4, 4)).unwrap();
+        assert!(gray
+            .chunks_exact(3)
+            .all(|px| px[0] == px[1] && px[1] == px[2]));
+    }
+
+    #[test]
+    fn restart_markers_change_no_pixel() {
+        for cover in [(19, 25), (9, 12), (4, 6), SIZE] {
+            let plain = covering(fixture("420_cv"), cover).unwrap();
+            assert_eq!(
+                covering(fixture("420_cv_restarts"), cover).unwrap(),
+                plain,
+                "{cover:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn progressive_and_small_frames_decode_at_full_size() {
+        for (name, cover) in [("progressive", (4, 4)), ("444", (20, 20)), ("444", SIZE)] {
+            let data = fixture(name);
+            assert_eq!(
+                covering(data, cover).unwrap(),
+                full(data).unwrap(),
+                "{name} {cover:?}"
+            );
+        }
+        assert_eq!(full(fixture("444")).unwrap().1, SIZE);
+    }
+
+    #[test]
+    fn a_sequential_stream_without_its_end_marker_still_decodes() {
+        // (zune-jpeg wants the EOI after a progressive frame's last scan.)
+        for (name, data) in FIXTURES.iter().filter(|(name, _)| *name != "progressive") {
+            let cut = &data[..data.len() - 2]; // drop the EOI marker
+            assert_eq!(&data[data.len() - 2..], [0xFF, 0xD9]);
+            assert_eq!(full(cut).unwrap(), full(data).unwrap(), "{name}");
+            assert_eq!(
+                covering(cut, (4, 4)).unwrap(),
+                covering(data, (4, 4)).unwrap(),
+                "{name}"
+            );
+        }
+    }
+
+    /// `data` with the frame header's size patched to `(height, width)`.
+    fn claiming(data: &[u8], (height, width): (usize, usize)) -> Vec<u8> {
+        let sof = data.windows(2).position(|m| m == [0xFF, 0xC0]).unwrap();
+        let mut patched = data.to_vec();
+        patched[sof + 5..sof + 7].copy_from_slice(&(height as u16).to_be_bytes());
+        patched[sof + 7..sof + 9].copy_from_slice(&(width as u16).to_be_bytes());
+        patched
+    }
+
+    #[test]
+    fn a_header_claiming_more_pixels_than_the_data_holds_is_refused() {
+        for name in ["444", "420", "gray"] {
+            // Far more blocks than bytes: refused by the survey, before any decoding.
+            let huge = claiming(fixture(name), (4096, 4096));
+            for result in [
+                full(&huge),
+                covering(&huge, (128, 128)),
+                covering(&huge, (4096, 4096)),
+            ] {
+                let e = result.unwrap_err().to_string();
+                assert!(
+                    e.contains("scan 0 ends before its last block") && e.contains("4096x4096"),
+                    "{e}"
+                );
+            }
+            // Twice the rows: plausible in bytes, so the decoders find that the data runs out.
+            let tall = claiming(fixture(name), (2 * SIZE.0, SIZE.1));
+            for result in [full(&tall), covering(&tall, (8, 8))] {
+                let e = result.unwrap_err().to_string();
+                assert!(e.contains(huffman::DATA_ENDS_EARLY), "{name}: {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn every_truncation_is_an_error_and_no_corruption_panics() {
+        for (name, data) in FIXTURES {
+            let scan_end = Survey::read("data", data)
+                .unwrap()
+                .scans
+                .last()
+                .unwrap()
+                .data
+                .end;
+            for cut in 0..scan_end {
+                let (head, with_eoi) = (&data[..cut], [&data[..cut], &[0xFF, 0xD9]].concat());
+                for stream in [head, with_eoi.as_slice()] {
+                    let results = [full(stream), covering(stream, (4, 4))];
+                    // zune-jpeg zero-fills a progressive scan cut short; the survey bounds its cost.
+                    if name != "progressive" {
+                        assert!(results.iter().all(|r| r.is_err()), "{name} cut at {cut}");
+                    }
+                }
+            }
+            let mut corrupt = data.to_vec();
+            for i in 2..data.len() {
+                for flip in [0x01, 0x80, 0xFF] {
+                    corrupt[i] ^= flip;
+                    let _ = full(&corrupt); // Ok or Err, never a panic
+                    let _ = covering(&corrupt, (9, 12));
+                    corrupt[i] ^= flip;
+                }
+            }
+        }
+    }
 
     #[test]
     fn garbage_and_truncated_streams_are_errors() {
