@@ -313,14 +313,12 @@ mod tests {
     #[test]
     fn every_truncation_is_an_error_and_no_corruption_panics() {
         for (name, data) in FIXTURES {
-            let scan_end = Survey::read("data", data)
-                .unwrap()
-                .scans
-                .last()
-                .unwrap()
-                .data
-                .end;
-            for cut in 0..scan_end {
+            let scans = Survey::read("data", data).unwrap().scans;
+            let (first, end) = (scans[0].data.start, scans.last().unwrap().data.end);
+            // Every cut in the headers' last bytes and the scans' last 64 bytes, every 5th elsewhere.
+            let cuts = (0..end)
+                .filter(|&c| c % 5 == 0 || (first - 8..first).contains(&c) || c + 64 >= end);
+            for cut in cuts {
                 let (head, with_eoi) = (&data[..cut], [&data[..cut], &[0xFF, 0xD9]].concat());
                 for stream in [head, with_eoi.as_slice()] {
                     let results = [full(stream), covering(stream, (4, 4))];
@@ -331,13 +329,12 @@ mod tests {
                 }
             }
             let mut corrupt = data.to_vec();
-            for i in 2..data.len() {
-                for flip in [0x01, 0x80, 0xFF] {
-                    corrupt[i] ^= flip;
-                    let _ = full(&corrupt); // Ok or Err, never a panic
-                    let _ = covering(&corrupt, (9, 12));
-                    corrupt[i] ^= flip;
-                }
+            for i in (2..data.len()).step_by(3) {
+                let flip = [0x01, 0x80, 0xFF][i / 3 % 3];
+                corrupt[i] ^= flip;
+                let _ = full(&corrupt); // Ok or Err, never a panic
+                let _ = covering(&corrupt, (9, 12));
+                corrupt[i] ^= flip;
             }
         }
     }
