@@ -201,9 +201,11 @@ def test_decode_grayscale_progressive_and_cmyk():
 
 
 def test_fused_jpeg_path_equals_decode_then_preprocess():
+    """At a model input that no DCT scale covers (480 rows for 256) the fused path decodes at full size; the
+    scaled decode for smaller inputs is tested against libjpeg-turbo's in test_jpeg_scaled.py."""
     jpegs = [simplejpeg.encode_jpeg(scene(480, 848, v), quality=85) for v in range(3)]
-    fused = core.preprocess_jpeg(jpegs, 128, MEAN, STD)
-    np.testing.assert_array_equal(fused, core.preprocess([core.decode_jpeg(j) for j in jpegs], 128, MEAN, STD))
+    fused = core.preprocess_jpeg(jpegs, 256, MEAN, STD)
+    np.testing.assert_array_equal(fused, core.preprocess([core.decode_jpeg(j) for j in jpegs], 256, MEAN, STD))
     out = np.zeros((3, 3, 128, 128), np.float16)
     core.preprocess_jpeg(jpegs, 128, MEAN, STD, out=out, antialias=False)
     ref = core.preprocess([core.decode_jpeg(j) for j in jpegs], 128, MEAN, STD, dtype="float16", antialias=False)
