@@ -35,6 +35,15 @@ def _png(array: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def _claiming(height: int, width: int) -> bytes:
+    """A 320x240 JPEG whose frame header (SOF0) is patched to claim `height` x `width` pixels."""
+    buf = io.BytesIO()
+    Image.fromarray(make_frames(1, 3, (240, 320))[0]).save(buf, format="JPEG", quality=85)
+    data = buf.getvalue()
+    sof = data.index(b"\xff\xc0")
+    return data[: sof + 5] + height.to_bytes(2, "big") + width.to_bytes(2, "big") + data[sof + 9 :]
+
+
 def _start_cases(views):
     """(name, start message, expected code, a word the message must contain)."""
     ok = _frames(views)
@@ -96,6 +105,18 @@ def _start_cases(views):
             "decodable",
         ),
         ("frame type", P.start_message(P.text_prompt("a man"), ["hello"] + ok[1:], 0.0), "bad_image", "JPEG bytes"),
+        (  # 10 KB that would decode into 16 M zero-filled pixels: refused before decoding
+            "jpeg size lie",
+            P.start_message(P.text_prompt("a man"), [_claiming(4096, 4096)] + ok[1:], 0.0),
+            "bad_image",
+            "ends before its last block",
+        ),
+        (
+            "jpeg rows lie",
+            P.start_message(P.text_prompt("a man"), [_claiming(480, 320)] + ok[1:], 0.0),
+            "bad_image",
+            "ends before its last block",
+        ),
         (
             "geometry half",
             P.start_message(P.text_prompt("a man"), ok, 0.0, intrinsics=np.ones((views, 4))),
