@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import io
 import statistics
 import sys
 import time
@@ -142,8 +143,59 @@ def bench_jpeg(repeats: int) -> Result:
         {"simplejpeg + PIL + numpy": ms["simplejpeg + PIL + numpy"]},
         {"simplejpeg + PIL + numpy": 2.0},
         [
-            f"JPEG of {len(jpeg) / 1024:.0f} KiB; decode alone: core (zune-jpeg) {ms['core decode only']:.2f} ms, "
+            f"JPEG of {len(jpeg) / 1024:.0f} KiB (no DCT scale covers 512 px from 720 rows, so full size); "
+            f"decode alone: core (zune-jpeg) {ms['core decode only']:.2f} ms, "
             f"simplejpeg (libjpeg-turbo) {ms['simplejpeg decode only']:.2f} ms",
+        ],
+    )
+
+
+def pil_draft_numpy(jpeg: bytes, size: int) -> np.ndarray:
+    """Pillow's scaled decode (libjpeg-turbo's reduced IDCT, Image.draft) at the smallest scale still covering
+    `size`, then the antialiased resize and numpy normalisation."""
+    image = Image.open(io.BytesIO(jpeg))
+    image.draft("RGB", (size, size))
+    return numpy_normalise(np.asarray(image.convert("RGB").resize((size, size), Image.BILINEAR)))
+
+
+def bench_jpeg_views(repeats: int) -> Result:
+    """Three 640x480 JPEG views (quality 85, 4:4:4 as the robot client encodes them) -> normalised 3x3x128x128
+    float32, the default model's input: the DCT-scaled fused path (1/2 here) against the full-size decode then
+    resize (decode_jpeg per view, then preprocess) and against Pillow's draft decode then resize."""
+    size = 128
+    out = np.empty((3, 3, size, size), np.float32)
+    views = {
+        ss: [simplejpeg.encode_jpeg(camera_frame(480, 640, v), quality=85, colorsubsampling=ss) for v in range(3)]
+        for ss in ("444", "420")
+    }
+
+    def contenders(jpegs: list[bytes]) -> dict[str, Callable[[], object]]:
+        return {
+            "scaled": lambda: core.preprocess_jpeg(jpegs, size, MEAN, STD, out=out),
+            "full": lambda: core.preprocess([core.decode_jpeg(j) for j in jpegs], size, MEAN, STD, out=out),
+            "pil": lambda: [pil_draft_numpy(j, size) for j in jpegs],
+        }
+
+    level = 1 / 255 / STD[0]  # one level of 255 after normalisation
+    for jpegs in views.values():  # libjpeg-turbo's scaled decode and ours agree to a few levels
+        diff = np.abs(
+            core.preprocess_jpeg(jpegs, size, MEAN, STD) - np.stack([pil_draft_numpy(j, size) for j in jpegs])
+        )
+        assert diff.max() <= 3 * level + 1e-5 and diff.mean() <= 0.5 * level, (diff.max() / level, diff.mean() / level)
+    timed = {f"{ss} {name}": fn for ss, jpegs in views.items() for name, fn in contenders(jpegs).items()}
+    ms = time_interleaved(timed, repeats)
+    kib = sum(len(j) for j in views["444"]) / 1024
+    return Result(
+        "3 JPEG views 640x480 4:4:4 -> 3x3x128x128 f32",
+        ms["444 scaled"],
+        {"full-size decode + resize": ms["444 full"], "Pillow draft + resize": ms["444 pil"]},
+        {"full-size decode + resize": 3.0, "Pillow draft + resize": 1.0},
+        [
+            f"{kib:.0f} KiB for the three views; the issue's goal is 2 ms for the three, here "
+            f"{ms['444 scaled']:.2f} ms (scaled) against {ms['444 full']:.2f} ms (full size)",
+            f"4:2:0 views: scaled {ms['420 scaled']:.2f} ms, full size {ms['420 full']:.2f} ms "
+            f"({ms['420 full'] / ms['420 scaled']:.2f}x), Pillow draft {ms['420 pil']:.2f} ms "
+            f"({ms['420 pil'] / ms['420 scaled']:.2f}x)",
         ],
     )
 
@@ -213,7 +265,7 @@ def bench_bank(repeats: int) -> Result:
 
 BENCHMARKS: dict[str, Callable[[int], list[Result]]] = {
     "resize": lambda n: [bench_resize(n)],
-    "jpeg": lambda n: [bench_jpeg(n)],
+    "jpeg": lambda n: [bench_jpeg(n), bench_jpeg_views(n)],
     "roi_align": lambda n: [bench_roi_align(n, 1), bench_roi_align(max(n // 4, 5), 32)],
     "bank": lambda n: [bench_bank(n)],
 }
