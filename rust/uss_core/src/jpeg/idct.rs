@@ -30,7 +30,13 @@ fn kernels() -> &'static Kernels {
                             ((2 * m + 1) as f64 * u as f64 * std::f64::consts::PI / 16.0).cos()
                         })
                         .sum();
-                    let weight = (scale * sum / group as f64) as f32;
+                    // Frequencies that average out over each group (u = 4 for k = 4; 2, 4, 6 for k = 2)
+                    // sum to rounding noise: make them exact zeros, which the passes skip (`CONTRIBUTING`).
+                    let weight = if sum.abs() < 1e-9 {
+                        0.0
+                    } else {
+                        (scale * sum / group as f64) as f32
+                    };
                     by_output[level][n][u] = weight;
                     by_coef[level][u][n] = weight;
                 }
@@ -39,6 +45,9 @@ fn kernels() -> &'static Kernels {
         Kernels { by_output, by_coef }
     })
 }
+
+/// CONTRIBUTING[log2 k]: bit u set when coefficient row / column u reaches a k-point output at all.
+const CONTRIBUTING: [u8; 4] = [0b0000_0001, 0b1010_1011, 0b1110_1111, 0b1111_1111];
 
 /// Dequantised coefficients `coef` (natural order) -> `ky` rows of `kx` pixels at `out[y * stride + x]`,
 /// level-shifted and clamped to 0..=255. `rows` / `columns`: bit v set when row / column v of `coef`
@@ -87,6 +96,8 @@ fn reduce<const KX: usize, const KY: usize>(
     out: &mut [u8],
     stride: usize,
 ) {
+    let rows = rows & CONTRIBUTING[KY.trailing_zeros() as usize];
+    let columns = columns & CONTRIBUTING[KX.trailing_zeros() as usize];
     if rows <= 1 && columns <= 1 {
         // DC only: a flat block at the mean, C0 / 8.
         let level = to_level(coef[0] / 8.0);
