@@ -66,7 +66,9 @@ def decode_jpeg(data: bytes) -> npt.NDArray[np.uint8]:
 
     data: the JPEG stream as `bytes` (wrap a bytearray or memoryview in bytes()). The decoder is
         zune-jpeg: within a few levels of libjpeg-turbo (different IDCT rounding and chroma upsampling).
-    Raises ValueError naming `data` when the stream cannot be decoded.
+    Raises ValueError naming `data` when the stream cannot be decoded, including a scan that ends before
+    its last block (a truncated stream, or a frame header claiming more pixels than the data holds:
+    refused before decoding when its scans are too short for the blocks claimed).
     """
 
 def preprocess_jpeg(
@@ -81,9 +83,14 @@ def preprocess_jpeg(
 ) -> npt.NDArray[np.float32] | npt.NDArray[np.float16]:
     """`decode_jpeg` then `preprocess`, fused per view (the decoded frame never reaches Python).
 
-    jpegs: one JPEG `bytes` per view. Other arguments and the result are as for `preprocess`. The output
-    equals `preprocess([decode_jpeg(j) for j in jpegs], ...)` exactly. Raises ValueError naming
-    `jpegs[i]` for an undecodable stream.
+    jpegs: one JPEG `bytes` per view. Other arguments and the result are as for `preprocess`. With
+        antialias=True a view whose sides are at least 2, 4 or 8 times the model input's is decoded in the
+        DCT domain at 1/2, 1/4 or 1/8 scale (the largest that still covers `size` on both axes, Pillow's
+        `Image.draft` rule; sequential frames: baseline or extended, grayscale or three components with
+        4:4:4, 4:2:2, 4:2:0 or 4:4:0 sampling), then resized as `preprocess` does: within 3 levels of
+        Pillow's draft decode then resize for 4:4:4, 4:2:0 and grayscale. Otherwise, and for
+        antialias=False, the output equals `preprocess([decode_jpeg(j) for j in jpegs], ...)` exactly.
+    Raises ValueError naming `jpegs[i]` for an undecodable stream, as `decode_jpeg` does.
     """
 
 def roi_align(

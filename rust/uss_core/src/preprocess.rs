@@ -10,6 +10,10 @@
 //! float32 operations of the reference `(x / 255 - mean) / std`, so it is bit-identical to numpy's
 //! result for the same resized bytes and costs one load per value.
 //!
+//! JPEG views resized with the antialiased filter are decoded at the smallest DCT scale (1/2, 1/4, 1/8)
+//! that still covers the model input (see `jpeg`), so a 640x480 view for a 128 px input is decoded at
+//! 320x240 and never at full size.
+//!
 //! Scratch buffers (resizer state, the resized image, decoded JPEGs, a gathered copy of a
 //! non-contiguous frame) live per thread and are reused, so steady-state calls do not allocate.
 
@@ -151,6 +155,7 @@ impl Preprocess {
     }
 
     /// Decode `jpegs`, then resize and normalise them into `out` ([v, 3, h, w], C order), one view each.
+    /// With the antialiased resize a view is decoded at the smallest DCT scale that still covers h x w.
     pub fn run_jpegs<T: OutputElement>(&self, jpegs: &[&[u8]], out: &mut [T]) -> Result<()> {
         check_views("jpegs", jpegs.len())?;
         self.check_out(out.len(), jpegs.len())?;
