@@ -65,8 +65,8 @@ pub(crate) fn dct_scale(
 }
 
 /// What follows a single scan handed to zune-jpeg: eight 0xFF data bytes (stuffed as FF 00), all one
-/// bits, which covers its 64-bit look-ahead. No Huffman code is all ones, so a block that reads into them
-/// fails to decode.
+/// bits, which covers its 64-bit look-ahead. JPEG reserves the all-ones codes (T.81 Annex C), so a block
+/// that reads into them fails to decode.
 const SCAN_PADDING: [u8; 16] = [
     0xFF, 0x00, 0xFF, 0x00, 0xFF, 0x00, 0xFF, 0x00, 0xFF, 0x00, 0xFF, 0x00, 0xFF, 0x00, 0xFF, 0x00,
 ];

@@ -3,10 +3,11 @@
 //! or 4, which covers 4:4:4, 4:2:2, 4:2:0 and 4:4:0.
 //!
 //! At scale 1/s every 8x8 luma block becomes k = 8/s pixels a side through the reduced IDCT, so the
-//! full-size image is never formed. As in libjpeg-turbo, a subsampled chroma block is reduced less (by
-//! k times its subsampling ratio), which lands it on the luma grid with no upsampling step. The output is
-//! ceil(W/s) x ceil(H/s) RGB, libjpeg's scaled size. Other frames (progressive, CMYK, 4:1:1, several
-//! scans) return `None` from `Plan::new` and take the full-size path.
+//! full-size image is never formed. A subsampled chroma block is reduced less, to k times its subsampling
+//! ratio per axis, which lands it on the luma grid with no upsampling step (libjpeg-turbo does the same
+//! for 4:2:0, and upsamples 4:2:2 chroma with a triangle filter). The output is ceil(W/s) x ceil(H/s)
+//! RGB, libjpeg's scaled size. Other frames (progressive, CMYK, several scans, or chroma that would need
+//! more than 8 pixels a block: 4:1:1 at 1/2) return `None` from `Plan::new` and take the full-size path.
 
 use super::huffman::{BitReader, HuffmanTable};
 use super::idct::reduce_block;

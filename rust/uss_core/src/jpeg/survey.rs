@@ -398,7 +398,7 @@ impl<'a> Walker<'a> {
         let Some(frame) = &self.frame else {
             return Err(self.error("a scan before the frame header"));
         };
-        let count = usize::from(*self.bytes(body, 0, 1)?.first().unwrap_or(&0));
+        let count = usize::from(self.bytes(body, 0, 1)?[0]);
         if !(1..=4).contains(&count) || body.len() != 4 + 2 * count {
             return Err(self.error(format!(
                 "a scan header with {count} components in {} bytes",
