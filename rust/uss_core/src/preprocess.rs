@@ -10,6 +10,10 @@
 //! float32 operations of the reference `(x / 255 - mean) / std`, so it is bit-identical to numpy's
 //! result for the same resized bytes and costs one load per value.
 //!
+//! JPEG views resized with the antialiased filter are decoded at the smallest DCT scale (1/2, 1/4, 1/8)
+//! that still covers the model input (see `jpeg`), so a 640x480 view for a 128 px input is decoded at
+//! 320x240 and never at full size.
+//!
 //! Scratch buffers (resizer state, the resized image, decoded JPEGs, a gathered copy of a
 //! non-contiguous frame) live per thread and are reused, so steady-state calls do not allocate.
 
@@ -22,7 +26,7 @@ use half::f16;
 use ndarray::ArrayView3;
 
 use crate::error::{ensure_finite, shape_str, CoreError, Result};
-use crate::jpeg::decode_jpeg_into;
+use crate::jpeg::{decode_jpeg_covering, decode_jpeg_into};
 use crate::threads::for_each_chunk;
 
 /// Largest accepted side, in pixels, of an input frame or of the model input (fast_image_resize uses u32
@@ -151,11 +155,21 @@ impl Preprocess {
     }
 
     /// Decode `jpegs`, then resize and normalise them into `out` ([v, 3, h, w], C order), one view each.
+    /// With the antialiased resize a view is decoded at the smallest DCT scale that still covers h x w.
     pub fn run_jpegs<T: OutputElement>(&self, jpegs: &[&[u8]], out: &mut [T]) -> Result<()> {
         check_views("jpegs", jpegs.len())?;
         self.check_out(out.len(), jpegs.len())?;
         self.run_views("jpegs", out, |i, source| {
-            let size = decode_jpeg_into(&format!("jpegs[{i}]"), jpegs[i], source)?;
+            let arg = format!("jpegs[{i}]");
+            let size = match self.resample {
+                // The antialiased resize only averages, so a DCT-scaled decode that still covers the
+                // model input loses nothing it would keep; the interpolating resize samples pixels, so it
+                // gets the full-size frame it was matched against.
+                Resample::Antialiased => {
+                    decode_jpeg_covering(&arg, jpegs[i], (self.height, self.width), source)?
+                }
+                Resample::Interpolated => decode_jpeg_into(&arg, jpegs[i], source)?,
+            };
             Ok(Loaded::InSource(size))
         })
     }
