@@ -27,7 +27,7 @@ from uss_serve import model_config as mc
 from uss_serve.dead_reckoning import dead_reckon
 from uss_serve.engine import Engine
 from uss_serve.prompt_encoding import EncodedPrompt, PromptSpec, encode
-from uss_serve.step_parsing import StepRequest
+from uss_serve.step_parsing import StepRequest, jpeg_size
 from uss_serve.velocity import VelocityLimits, plan_to_velocity
 
 PRESENCE_THRESHOLD = 0.5  # paper: fall back when every view's presence probability is below this
@@ -94,7 +94,24 @@ class TrackState:
     def decode_and_preprocess(
         self, frames: list[np.ndarray | bytes], timing: dict[str, float]
     ) -> list[tuple[int, int]]:
-        """Frames -> self.images [1, v, 3, h, w]; returns each view's (H, W)."""
+        """Frames -> self.images [1, v, 3, h, w]; returns each view's (H, W).
+
+        All-JPEG frames take the Rust core's fused path (each view decoded at the smallest DCT scale that still
+        covers the model input, then resized): `decode_ms` is then decode and resize together, `preprocess_ms`
+        0. Frames with a raw view are decoded, then resized, and timed apart."""
+        pre = self.engine.preprocess
+        if all(isinstance(f, bytes) for f in frames):
+            sizes = [jpeg_size(f) for f in frames]
+            if None not in sizes:
+                t0 = time.perf_counter()
+                try:
+                    core.preprocess_jpeg(
+                        frames, pre.size, pre.mean, pre.std, out=self.images[0], antialias=pre.antialias
+                    )
+                except ValueError as exc:
+                    raise ProtocolError("bad_image", f"frames are not decodable JPEG: {str(exc)[:200]}") from None
+                timing["decode_ms"], timing["preprocess_ms"] = _ms(time.perf_counter() - t0), 0.0
+                return sizes
         t0 = time.perf_counter()
         decoded = []
         for i, frame in enumerate(frames):
@@ -105,7 +122,6 @@ class TrackState:
                     raise ProtocolError("bad_image", f"frames[{i}] is not decodable JPEG: {str(exc)[:200]}") from None
             decoded.append(frame)
         t1 = time.perf_counter()
-        pre = self.engine.preprocess
         try:
             core.preprocess(decoded, pre.size, pre.mean, pre.std, out=self.images[0], antialias=pre.antialias)
         except ValueError as exc:  # e.g. a frame side beyond what the resizer takes

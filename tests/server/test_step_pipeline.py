@@ -129,3 +129,24 @@ def _claims(jpeg: bytes, h: int, w: int) -> bytes:
     while jpeg[i + 1] not in (0xC0, 0xC1, 0xC2):
         i += 2 + int.from_bytes(jpeg[i + 2 : i + 4], "big")
     return jpeg[: i + 5] + h.to_bytes(2, "big") + w.to_bytes(2, "big") + jpeg[i + 9 :]
+
+
+def test_all_jpeg_frames_take_the_fused_scaled_decode(engine):
+    """Every view JPEG: the model input is the Rust core's fused scaled decode + resize, exactly; a raw view among
+    them sends all through decode, then resize (timed apart)."""
+    st = TrackState(engine, VelocityLimits())
+    views = engine.config.views
+    frames = make_frames(views, 7, (480, 640), jpeg_views=range(views))
+    timing = {}
+    sizes = st.decode_and_preprocess(frames, timing)
+    pre = engine.preprocess
+    want = core.preprocess_jpeg(frames, pre.size, pre.mean, pre.std, antialias=pre.antialias)
+    assert sizes == [(480, 640)] * views and timing["preprocess_ms"] == 0.0
+    np.testing.assert_array_equal(st.images[0], want)
+    mixed = [core.decode_jpeg(frames[0]), *frames[1:]]
+    timing = {}
+    st.decode_and_preprocess(mixed, timing)
+    assert timing["preprocess_ms"] > 0.0
+    decoded = [core.decode_jpeg(f) if isinstance(f, bytes) else f for f in mixed]
+    full = core.preprocess(decoded, pre.size, pre.mean, pre.std, antialias=pre.antialias)
+    np.testing.assert_array_equal(st.images[0], full)
