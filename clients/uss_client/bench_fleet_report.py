@@ -129,16 +129,9 @@ def capacity_sentence(capacity: dict[str, Any]) -> str:
 
 
 def markdown(report: dict[str, Any]) -> str:
-    m, s, model = report["machine"], report["settings"], report["model"]
+    s = report["settings"]
     lines = [
-        "# uss-bench fleet",
-        "",
-        f"- command: `{' '.join(report['command'])}`",
-        f"- machine: {m.get('cpu')}, {m.get('cores_usable', m.get('cores'))} usable cores, {m.get('platform')}, "
-        f"load average {m.get('load_average')} at the start",
-        f"- model: {model.get('file')} (config {model.get('config')}, "
-        f"{'UNTRAINED seeded weights' if model.get('untrained') else 'trained weights'}), "
-        f"{report['views']} views at {model.get('input_size')} px, server {report['server']}",
+        *bench_report.header_lines(report, "uss-bench fleet"),
         f"- load: robots open-loop at {s['rate_hz']:g} Hz each over WebSocket, latest frame wins, phases staggered; "
         f"{s['prompt']} prompt; {s['seconds']:g} s measured after {s['warmup']:g} s warm-up; frames {s['size']} as "
         f"{'JPEG q' + str(s['jpeg_quality']) if s['jpeg'] else 'raw uint8 RGB'}",

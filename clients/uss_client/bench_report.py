@@ -157,10 +157,11 @@ def fmt(value: Any, digits: int = 1) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
 
-def markdown(report: dict[str, Any]) -> str:
-    m, s, model = report["machine"], report["settings"], report["model"]
-    lines = [
-        "# uss-bench",
+def header_lines(report: dict[str, Any], title: str) -> list[str]:
+    """A report's title, and the command, machine and model it measured (the first lines of its Markdown)."""
+    m, model = report["machine"], report["model"]
+    return [
+        f"# {title}",
         "",
         f"- command: `{' '.join(report['command'])}`",
         f"- machine: {m.get('cpu')}, {m.get('cores_usable', m.get('cores'))} usable cores, {m.get('platform')}, "
@@ -168,6 +169,13 @@ def markdown(report: dict[str, Any]) -> str:
         f"- model: {model.get('file')} (config {model.get('config')}, "
         f"{'UNTRAINED seeded weights' if model.get('untrained') else 'trained weights'}), "
         f"{report['views']} views at {model.get('input_size')} px, server {report['server']}",
+    ]
+
+
+def markdown(report: dict[str, Any]) -> str:
+    s = report["settings"]
+    lines = [
+        *header_lines(report, "uss-bench"),
         f"- load: {s['streams']} stream(s), {s['rounds']} x at least {s['seconds']:g} s and {s['min_steps']} replies "
         f"per stream measured, each after {s['warmup']:g} s warm-up, frames {s['size']} as "
         f"{'JPEG q' + str(s['jpeg_quality']) if s['jpeg'] else 'raw uint8 RGB'}",
