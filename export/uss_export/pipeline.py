@@ -1,10 +1,13 @@
-"""A recipe run from nothing into one folder: data -> encoder -> base -> DAgger round -> final -> export.
+"""A recipe run from nothing into one folder: data -> encoder -> base -> DAgger round -> final -> a second
+DAgger round -> final2 -> export.
 
     OUT/data/          the teacher's episodes (uss-sim-data), one index per split
     OUT/vision/        the image encoder's released weights (encoder.pt)
     OUT/base/uss.pt    the first imitation stage, and its export base/uss-tiny.onnx for the DAgger round
     OUT/dagger/        the base model's rollouts through a real uss-serve, labelled by the teacher
-    OUT/final/uss.pt   the second stage, on the teacher's episodes and the rollouts
+    OUT/final/uss.pt   the second stage (from base), on the teacher's episodes and those rollouts
+    OUT/dagger2/       the final model's rollouts (its export final/uss-tiny.onnx drives), labelled the same way
+    OUT/final2/uss.pt  the third stage (from final), on the teacher's episodes and the second round's rollouts
     OUT/export/        the model to serve: MODEL.onnx, MODEL.text.onnx, MODEL.prompt.onnx
     OUT/recipe.json    the recipe as run; OUT/timings.tsv one line per stage (name, seconds)
 
@@ -30,10 +33,14 @@ from uss_serve.model_config import get_config
 
 from .exporter import build_model, export_model
 from .mobilenet import LICENCE, mobilenet_v2_weights
-from .recipe import Recipe
+from .recipe import DaggerRound, Recipe
 from .trainer import StageRun, train_stage
 
-STAGES = ("data", "vision", "base", "dagger", "final", "export")
+STAGES = ("data", "vision", "base", "dagger", "final", "dagger2", "final2", "export")
+# Each DAgger round's driver and the stage trained on its rollouts, and each stage's init.
+ROUND_DRIVER = {"dagger": "base", "dagger2": "final"}
+STAGE_ROUND = {"final": "dagger", "final2": "dagger2"}
+STAGE_INIT = {"final": "base", "final2": "final"}
 
 
 @dataclass(frozen=True)
@@ -75,8 +82,10 @@ class Pipeline:
             "data": self.data,
             "vision": self.vision,
             "base": lambda: self.train("base"),
-            "dagger": self.dagger,
+            "dagger": lambda: self.dagger("dagger"),
             "final": lambda: self.train("final"),
+            "dagger2": lambda: self.dagger("dagger2"),
+            "final2": lambda: self.train("final2"),
             "export": self.export,
         }
         for name in STAGES:
@@ -136,12 +145,12 @@ class Pipeline:
 
     def train(self, stage: str) -> None:
         encoder = self.out / "vision" / "encoder.pt"
-        data = (self.out / "data",) if stage == "base" else (self.out / "data", self.out / "dagger")
+        data = (self.out / "data",) if stage == "base" else (self.out / "data", self.out / STAGE_ROUND[stage])
         run = StageRun(
             out=self.checkpoint(stage),
             data=data,
             cache=self.cache,
-            init=self.checkpoint("base") if stage == "final" else None,
+            init=self.checkpoint(STAGE_INIT[stage]) if stage in STAGE_INIT else None,
             vision_checkpoint=encoder if stage == "base" and encoder.is_file() else None,
             device=self.machine.device,
             threads=self.machine.threads,
@@ -149,18 +158,20 @@ class Pipeline:
         )
         train_stage(self.recipe, stage, run)
 
-    def dagger(self) -> None:
-        """The base model, exported and served, drives; the teacher labels every state it reaches."""
-        base_model = self.out / "base" / f"{self.model_name}.onnx"
-        self._export(self.checkpoint("base"), base_model)
-        round_ = self.recipe.dagger
-        with LocalServer(base_model, log=self.out / "dagger" / "serve.log") as server:
+    def dagger(self, name: str) -> None:
+        """A DAgger round: the previous stage's model, exported and served, drives; the teacher labels every state
+        it reaches. The rollouts go to OUT/NAME."""
+        driver = ROUND_DRIVER[name]
+        model = self.out / driver / f"{self.model_name}.onnx"
+        self._export(self.checkpoint(driver), model)
+        round_: DaggerRound = getattr(self.recipe, name)
+        with LocalServer(model, log=self.out / name / "serve.log") as server:
             jobs = []
             for split in ("dt", "stt", "at"):  # dt (the largest) beside the others: two streams, two cores
                 count = getattr(round_, split)
                 if count == 0:
                     continue
-                args = ["--server", server.ws_url, "--out", str(self.out / "dagger"), "--split", split]
+                args = ["--server", server.ws_url, "--out", str(self.out / name), "--split", split]
                 args += ["--episodes", str(count), "--seed", str(round_.seed)]
                 args += ["--max-steps", str(self.recipe.episodes.max_steps), "--image-size", str(self.image_size)]
                 args += self._progress_flag()
@@ -168,7 +179,7 @@ class Pipeline:
             _run_modules_two_at_a_time("uss_export.dagger", jobs)
 
     def export(self) -> None:
-        self._export(self.checkpoint("final"), self.served_model)
+        self._export(self.checkpoint("final2"), self.served_model)
 
     def _export(self, checkpoint: Path, out: Path) -> None:
         model, provenance = build_model("", str(checkpoint))

@@ -1,7 +1,8 @@
 """Training recipes: how a model is trained, as data (frozen dataclasses in a registry looked up by name).
 
 A `Recipe` is everything `uss-train --recipe NAME` does from nothing: the teacher's episodes to record, the
-image encoder's weights, two imitation stages around one DAgger round, and the export. The model's shape
+image encoder's weights, an imitation stage, then two DAgger rounds each followed by a fine-tune on its
+rollouts, and the export. The model's shape
 is the named model config (`uss_serve.model_config`); the recipe holds only how it is trained: the objective,
 the optimiser and the schedule of each stage. `override` changes single fields by dotted path, the way
 `uss-train --set base.steps=1000` does, with the field's own type.
@@ -83,7 +84,7 @@ class Episodes:
 
 @dataclass(frozen=True)
 class DaggerRound:
-    """Rollouts of the first stage's model through a real uss-serve, labelled by the teacher (appendix B)."""
+    """Rollouts of the previous stage's model through a real uss-serve, labelled by the teacher (appendix B)."""
 
     stt: int = 6
     dt: int = 10
@@ -93,7 +94,9 @@ class DaggerRound:
 
 @dataclass(frozen=True)
 class Recipe:
-    """A model trained from nothing: data -> encoder weights -> base stage -> DAgger round -> final stage."""
+    """A model trained from nothing: data -> encoder weights -> base stage -> DAgger round -> final stage ->
+    second DAgger round (the final stage's model drives) -> final2 stage (from the final stage, on the teacher's
+    episodes and the second round's rollouts)."""
 
     name: str
     model: str  # model config name (uss_serve.model_config.CONFIGS)
@@ -104,6 +107,8 @@ class Recipe:
     base: Stage = field(default_factory=lambda: Stage(steps=2200, lr=1e-3, warmup=50, seed=0))
     dagger: DaggerRound = field(default_factory=DaggerRound)
     final: Stage = field(default_factory=lambda: Stage(steps=500, lr=3e-4, warmup=20, seed=1, dagger_weight=0.5))
+    dagger2: DaggerRound = field(default_factory=lambda: DaggerRound(stt=10, dt=20, at=10, seed=510000))
+    final2: Stage = field(default_factory=lambda: Stage(steps=800, lr=3e-4, warmup=20, seed=2, dagger_weight=0.5))
     probe_windows: int = 24  # fixed windows of the input-dependence probe at every checkpoint (0 = off)
 
     def to_dict(self) -> dict[str, Any]:
@@ -130,10 +135,13 @@ _DEBUG = dataclasses.replace(
     base=Stage(steps=3, lr=1e-3, warmup=1, seed=0, batch_size=2, loss_steps=2, context_frames=2),
     dagger=DaggerRound(stt=0, dt=1, at=0),
     final=Stage(steps=2, lr=3e-4, warmup=1, seed=1, batch_size=2, loss_steps=2, context_frames=2, dagger_weight=0.5),
+    dagger2=DaggerRound(stt=0, dt=1, at=0, seed=510000),
+    final2=Stage(steps=2, lr=3e-4, warmup=1, seed=2, batch_size=2, loss_steps=2, context_frames=2, dagger_weight=0.5),
     probe_windows=2,
 )
 
 RECIPES: dict[str, Recipe] = {r.name: r for r in (_TINY, _DEBUG)}
+TRAINING_STAGES = ("base", "final", "final2")  # the recipe's imitation stages, in order
 DEFAULT_RECIPE = "tiny"
 
 
@@ -188,7 +196,7 @@ def _parse(text: str, kind: type, path: str) -> Any:
 def check(recipe: Recipe, layers: int, memory_length: int) -> None:
     """Refuse values no run could use, naming the field (layers: the image encoder's blocks)."""
     problems = []
-    for name in ("base", "final"):
+    for name in TRAINING_STAGES:
         stage: Stage = getattr(recipe, name)
         if stage.steps < 2:
             problems.append(f"{name}.steps must be >= 2, got {stage.steps}")

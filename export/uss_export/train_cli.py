@@ -6,7 +6,8 @@
 
 Stages, in order (each skipped when a rerun finds it done; a training stage resumes from its checkpoint):
 data (the teacher's episodes), vision (the image encoder's released weights), base (imitation), dagger (the base
-model's rollouts through a real uss-serve), final (imitation on both), export (OUT/export/uss-<config>.onnx).
+model's rollouts through a real uss-serve, labelled by the teacher), final (from base, on both), dagger2 (the final
+model's rollouts), final2 (from final, on the teacher's episodes and those), export (OUT/export/uss-<config>.onnx).
 """
 
 from __future__ import annotations

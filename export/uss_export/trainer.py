@@ -30,7 +30,7 @@ from .mobilenet import LICENCE, WEIGHTS_SHA256, WHEEL_MEMBER
 from .model import USS
 from .optimisation import apply_freezing, build_optimizer, cosine_schedule, train_step
 from .probe import probe
-from .recipe import Recipe, Stage
+from .recipe import TRAINING_STAGES, Recipe, Stage
 
 _LOGGED = ("total", "waypoint", "presence", "world_model", "token", "attention", "position")
 
@@ -272,9 +272,9 @@ class _Run:
 
 
 def train_stage(recipe: Recipe, name: str, run: StageRun) -> Path:
-    """Train stage `name` ("base" or "final") of `recipe` into run.out, resuming a checkpoint of the same stage;
-    returns the checkpoint path."""
-    if name not in ("base", "final"):
-        raise ValueError(f"stage: expected base or final, got {name!r}")
+    """Train stage `name` ("base", "final" or "final2") of `recipe` into run.out, resuming a checkpoint of the same
+    stage; returns the checkpoint path."""
+    if name not in TRAINING_STAGES:
+        raise ValueError(f"stage: expected one of {', '.join(TRAINING_STAGES)}, got {name!r}")
     torch.set_num_threads(run.threads)
     return _Run(recipe, name, run).train()

@@ -10,6 +10,7 @@ import subprocess
 import sys
 
 import pytest
+from uss_export.pipeline import STAGES
 
 from uss_serve.engine import Engine
 
@@ -48,22 +49,24 @@ def run(tmp_path_factory):
 def test_every_stage_runs_and_the_model_serves(run):
     out, result = run
     stages = [line.split("\t")[0] for line in (out / "timings.tsv").read_text().splitlines()]
-    assert stages == ["data", "vision", "base", "dagger", "final", "export"]
+    assert stages == ["data", "vision", "base", "dagger", "final", "dagger2", "final2", "export"]
     assert json.loads((out / "recipe.json").read_text())["name"] == "debug"
-    assert json.loads((out / "dagger" / "index_dt.json").read_text())["dagger"]["policy"].startswith("server")
+    for round_ in ("dagger", "dagger2"):
+        assert json.loads((out / round_ / "index_dt.json").read_text())["dagger"]["policy"].startswith("server")
     model = out / "export" / "uss-tiny.onnx"
     assert f"the model to serve is {model}" in result.stderr
     engine = Engine(model)  # the server's own loader: the contract holds and the weights are the trained ones
     provenance = engine.provenance
     assert provenance["trained"] is True and provenance["identity"]["recipe"] == "debug"
-    assert provenance["identity"]["stage"] == "final" and provenance["init"] == "uss.pt"
+    assert provenance["identity"]["stage"] == "final2" and provenance["init"] == "uss.pt"
+    assert provenance["init_meta"]["identity"]["stage"] == "final"  # final2 starts from the final stage
 
 
 def test_a_rerun_skips_the_stages_done_and_another_recipe_is_refused(run, uss_train_main):
     out, _ = run
     again = uss_train_main("--recipe", "debug", "--out", str(out), "--no-progress")  # finds every stage on disk
     assert again.returncode == 0, again.stderr[-2000:]
-    assert again.stderr.count("done before, skipped") == 6
+    assert again.stderr.count("done before, skipped") == len(STAGES)
     other = uss_train_main("--recipe", "debug", "--out", str(out), "--set", "base.steps=4", "--no-progress")
     assert other.returncode == 2 and "holds a run of another recipe" in other.stderr
 
