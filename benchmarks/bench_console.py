@@ -100,7 +100,7 @@ def main() -> int:
                 for mode in fps:
                     pollers = []
 
-                    def on_open(session_id: str, mode=mode) -> None:
+                    def on_open(session_id: str, mode=mode, pollers=pollers) -> None:
                         browser.get(f"{server.http}/console#{session_id}" if mode == "browser" else "about:blank")
                         if mode == "poller":
                             pollers.append(Poller(server.http, session_id))

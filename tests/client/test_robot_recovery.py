@@ -159,7 +159,12 @@ def test_cut_link_is_resumed_with_the_same_session(server, image_args, tmp_path)
     assert stop["t"] > steps[3]["t"]
 
 
-def test_stalled_server_stops_the_robot_at_the_deadline(server, image_args, tmp_path):
+# A held-out simulated episode whose target the embedded default follows (tests/server/test_default_model.py), so
+# that the robot is moving when the server stalls.
+SIM_FOLLOWING = "--source sim --controller sim --sim-split stt --sim-seed 1000007 --sim-prompt box".split()
+
+
+def test_stalled_server_stops_the_robot_at_the_deadline(server, tmp_path):
     log = tmp_path / "log.jsonl"
     stalled = {}
 
@@ -172,7 +177,8 @@ def test_stalled_server_stops_the_robot_at_the_deadline(server, image_args, tmp_
 
     watcher = when(log, lambda r: len(results(r)) >= 3, stall)
     try:
-        assert run_robot(server.ws, image_args, log, 10, "--reply-timeout", "0.5") == 0
+        flags = "--steps 10 --rate 20 --print-every 0 --reply-timeout 0.5".split()
+        assert main(["--server", server.ws, *SIM_FOLLOWING, *flags, "--log-file", str(log)]) == 0
     finally:
         watcher.join(5)
         server.proc.send_signal(signal.SIGCONT)

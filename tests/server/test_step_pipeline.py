@@ -54,14 +54,23 @@ def _velocity(plan, cfg, previous, dt):
     )
 
 
+def _step_with_presence(engine, st: TrackState, seq: int, logit: float) -> tuple[dict, dict]:
+    """One step of `st` on fresh frames with every view's presence logit set to `logit`: (outputs, reply)."""
+    prepared = st.prepare(StepRequest(make_frames(engine.config.views, seq), 0.2 * seq, seq, 0))
+    outputs = dict(engine.step(prepared.feeds))
+    outputs["presence_logits"] = np.full_like(outputs["presence_logits"], logit)
+    return outputs, st.finish(prepared, outputs, 0.0)
+
+
 def test_fallback_follows_the_previous_plan_until_it_runs_out(engine):
     cfg = engine.config
     st = _state(engine)
     m = cfg.num_waypoints
+    _step_with_presence(engine, st, 1, 3.0)  # the target seen: the plan is the model's m waypoints
     pushed = st.bank.frames_pushed
     for i in range(1, m + 2):
         plan_before, command_before = st.plan.astype(np.float64), tuple(st.command)
-        prepared = st.prepare(StepRequest(make_frames(cfg.views, i), 0.2 * i, i, 0))
+        prepared = st.prepare(StepRequest(make_frames(cfg.views, i + 1), 0.2 * (i + 1), i + 1, 0))
         outputs = dict(engine.step(prepared.feeds))
         outputs["presence_logits"] = np.full_like(outputs["presence_logits"], -3.0)  # every view absent
         reply = st.finish(prepared, outputs, 0.0)
@@ -76,10 +85,7 @@ def test_fallback_follows_the_previous_plan_until_it_runs_out(engine):
             np.testing.assert_array_equal(reply["velocity"], [0, 0, 0])  # nothing left to follow: stand still
     assert st.bank.frames_pushed == pushed + m + 1  # frames seen during a fallback still enter the memory
 
-    prepared = st.prepare(StepRequest(make_frames(cfg.views, 99), 99.0, 99, 0))
-    outputs = dict(engine.step(prepared.feeds))
-    outputs["presence_logits"] = np.full_like(outputs["presence_logits"], 3.0)
-    reply = st.finish(prepared, outputs, 0.0)
+    _, reply = _step_with_presence(engine, st, 99, 3.0)
     assert reply["fallback"] is False and len(reply["plan"]) == m  # target seen again: the model's plan
 
 
