@@ -168,8 +168,7 @@ async def sessions(request: Request) -> Response:
 @router.get("/api/sessions/{session_id}")
 async def session(request: Request, session_id: str) -> Response:
     check_access(request)
-    ops = _ops(request)
-    return JSONResponse(session_detail(_session(request, session_id), ops.engine.config, ops.settings.velocity))
+    return JSONResponse(session_detail(_session(request, session_id)))
 
 
 @router.get("/api/sessions/{session_id}/views/{view}")

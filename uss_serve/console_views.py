@@ -17,9 +17,7 @@ from typing import Any
 import numpy as np
 from uss_client import protocol as P
 
-from uss_serve.model_config import USSConfig
 from uss_serve.session import Session
-from uss_serve.velocity import VelocityLimits
 
 THUMBNAIL_SIDE = 320  # pixels: a raw frame is shrunk to at most this before it is encoded for the console
 FPS_WINDOW_S = 2.0  # seconds: a session with no step in this long shows 0 FPS
@@ -71,15 +69,13 @@ def session_brief(session: Session) -> dict[str, Any]:
     }
 
 
-def session_detail(session: Session, cfg: USSConfig, limits: VelocityLimits) -> dict[str, Any]:
+def session_detail(session: Session) -> dict[str, Any]:
     """One session opened on the console: the brief, plus the last step's views, plan, command and timings."""
     st = session.state
     detail = session_brief(session)
     observed = st.observed
     detail["views"] = [] if observed is None else [{"width": w, "height": h} for h, w in observed.sizes]
     detail["pinned"] = None if st.pinned is None else {"seq": st.pinned.seq}
-    detail["waypoint_dt"] = cfg.waypoint_dt
-    detail["max_forward"] = limits.max_forward
     if observed is None:
         detail["result"] = None
         return detail

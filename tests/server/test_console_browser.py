@@ -38,9 +38,15 @@ def _image_folders(root: Path, views: int) -> list[Path]:
 
 
 def _wait(condition, what: str, timeout: float = 30.0):
+    """`condition()`'s first truthy value; an element not there yet, or gone with the page it was on, is a retry."""
+    from selenium.common.exceptions import NoSuchElementException, StaleElementReferenceException
+
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        value = condition()
+        try:
+            value = condition()
+        except (NoSuchElementException, StaleElementReferenceException):
+            value = None
         if value:
             return value
         time.sleep(0.1)
@@ -165,3 +171,24 @@ def test_without_the_token_the_console_shows_only_the_login(rig, browser):
     assert browser.find_elements("id", "login") and not browser.find_elements("id", "session-cards")
     api = httpx.get(srv.http + "/console/api/sessions")
     assert api.status_code == 401 and api.json()["code"] == "unauthorized"
+
+
+def test_what_robots_send_is_shown_as_text_never_run(rig, browser):
+    """A prompt is the robot's text: shown literally on the console, never parsed as the page's HTML."""
+    from selenium.webdriver.common.by import By
+    from server_harness import WsClient, make_frames
+
+    srv, _ = rig
+    hostile = '<img src=x onerror="window.pwned=1">'
+    with WsClient(srv, token=TOKEN) as ws:
+        views = ws.metadata["views"]
+        reply = ws.request(P.start_message(P.text_prompt(hostile), make_frames(views, 0), 0.0))
+        assert reply["type"] == P.SESSION, reply
+        browser.get(srv.http + "/console")
+        if browser.find_elements(By.ID, "token"):  # logged out by the test before
+            browser.find_element(By.ID, "token").send_keys(TOKEN)
+            browser.find_element(By.ID, "login-button").click()
+        card = _wait(lambda: browser.find_elements(By.CSS_SELECTOR, f'.card[data-id="{reply["session_id"]}"]'), "card")
+        assert hostile in card[0].text
+        assert not browser.find_elements(By.CSS_SELECTOR, '.card img[src="x"]')
+        assert browser.execute_script("return window.pwned") is None

@@ -69,13 +69,25 @@ function card(s) {
   img.alt = "front view";
   if (s.steps > 0) img.src = `${API}/${s.id}/views/0?t=${s.steps}`;
   const [cls, label] = stateOf(s);
+  // Text only (textContent, never innerHTML): prompts and error messages come from robots, not from this page.
   const meta = document.createElement("div");
   meta.className = "meta";
-  meta.innerHTML = `<b>${s.id}</b> <span class="badge ${cls}">${label}</span><br>` +
-    `${describePrompt(s.prompt)}<br>${s.fps.toFixed(1)} FPS · round trip ${s.round_trip_ms ?? "–"} ms · ` +
-    `server ${s.server_ms ?? "–"} ms · ` +
-    `${s.connected ? "connected" : "link down"}<br>presence ${fmt(s.presence)}` +
-    (s.last_error ? `<br><span class="error">${s.last_error.code}: ${s.last_error.message}</span>` : "");
+  const line = (text, className) => {
+    const span = document.createElement("div");
+    span.textContent = text;
+    if (className) span.className = className;
+    return span;
+  };
+  const title = line(`${s.id} `);
+  const badge = document.createElement("span");
+  badge.className = `badge ${cls}`;
+  badge.textContent = label;
+  title.append(badge);
+  meta.append(title, line(describePrompt(s.prompt)),
+    line(`${s.fps.toFixed(1)} FPS · round trip ${s.round_trip_ms ?? "–"} ms · server ${s.server_ms ?? "–"} ms · ` +
+      `${s.connected ? "connected" : "link down"}`),
+    line(`presence ${fmt(s.presence)}`));
+  if (s.last_error) meta.append(line(`${s.last_error.code}: ${s.last_error.message}`, "error"));
   el.append(img, meta);
   el.addEventListener("click", () => openSession(s.id));
   return el;
@@ -148,7 +160,7 @@ async function refreshSession() {
     el.querySelector(".label").textContent = `view ${i} · presence ${p == null ? "–" : p.toFixed(2)}`;
     el.querySelector(".bar").style.width = `${Math.round(100 * (p ?? 0))}%`;
   });
-  drawPlan(r, s.max_forward * s.waypoint_dt);
+  drawPlan(r);
   if (!frozen && r && r.seq !== lastSeq) {
     lastSeq = r.seq;
     s.views.forEach((_, i) => loadFrame(i, `${API}/${current}/views/${i}?t=${r.seq}`));
@@ -177,7 +189,7 @@ function redraw(i) {
   if (drawing && drawing.view === i) drawShape(ctx, drawing);
 }
 
-function drawPlan(r, scale) {
+function drawPlan(r) {
   const canvas = $("plan");
   const ctx = canvas.getContext("2d");
   const w = canvas.width, h = canvas.height;
