@@ -1,5 +1,5 @@
 """The operator console in a real headless Chromium, on a real `uss-serve` (with a token) and a real `uss-robot`
-streaming image folders with `--prompt-from console`: log in, open the session, draw a box on the frozen live
+streaming videos with `--prompt-from console`: log in, open the session, draw a box on the frozen live
 view, Track, watch the overlays follow, Stop and Release; a wrong token is refused."""
 
 import json
@@ -13,7 +13,6 @@ import httpx
 import numpy as np
 import pytest
 from browser_harness import chromium_or_skip
-from PIL import Image
 from server_harness import ServerProcess
 from uss_client import protocol as P
 
@@ -22,19 +21,22 @@ SIZE = (320, 240)  # frame (width, height)
 BOX = (80.0, 40.0, 240.0, 200.0)  # the box the test draws, frame pixels
 
 
-def _image_folders(root: Path, views: int) -> list[Path]:
-    """Per view, 10 frames of a red figure walking across a blue-grey room."""
-    folders = []
+def _videos(root: Path, views: int) -> list[Path]:
+    """Per view, a 10-frame video (lossless FFV1) of a red figure walking across a blue-grey room."""
+    import cv2
+
+    videos = []
     for v in range(views):
-        folder = root / f"view{v}"
-        folder.mkdir()
+        path = root / f"view{v}.avi"
+        out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), 10, SIZE)
         for i in range(10):
             frame = np.full((SIZE[1], SIZE[0], 3), (90, 90, 140), np.uint8)
             x = 100 + 4 * i + 8 * v
             frame[50:200, x : x + 50] = (200, 40, 40)
-            Image.fromarray(frame).save(folder / f"{i:03d}.jpg", quality=90)
-        folders.append(folder)
-    return folders
+            out.write(np.ascontiguousarray(frame[..., ::-1]))  # OpenCV writes BGR
+        out.release()
+        videos.append(path)
+    return videos
 
 
 def _wait(condition, what: str, timeout: float = 30.0):
@@ -62,11 +64,11 @@ def _steps(log: Path) -> list[dict]:
 def rig(tmp_path_factory, views_module):
     """(server, robot log path): a server with a token and a robot waiting for its target."""
     root = tmp_path_factory.mktemp("console")
-    folders = _image_folders(root, views_module)
+    videos = _videos(root, views_module)
     log = root / "robot.jsonl"
     with ServerProcess(env={P.TOKEN_ENV: TOKEN}) as srv:
-        args = [sys.executable, "-P", "-m", "uss_client.robot", "--server", srv.ws, "--source", "images", "--loop"]
-        args += [a for folder in folders for a in ("--input", str(folder))]
+        args = [sys.executable, "-P", "-m", "uss_client.robot", "--server", srv.ws, "--source", "video", "--loop"]
+        args += [a for video in videos for a in ("--input", str(video))]
         args += ["--prompt-from", "console", "--log-file", str(log), "--print-every", "0", "--duration", "300"]
         robot = subprocess.Popen(args, env={**os.environ, P.TOKEN_ENV: TOKEN})
         try:
