@@ -34,6 +34,13 @@ class StepRequest:
     received: float = field(default_factory=time.perf_counter)  # server clock, for queue_ms / total_ms
     request_id: Any = None
     last_rtt_ms: float | None = None  # the client's round trip of its previous step, for the console
+    sizes: list[tuple[int, int]] | None = None  # (H, W) per view, read off the frames (parse_frames reads them)
+
+    def frame_sizes(self) -> list[tuple[int, int]]:
+        """(H, W) per view: a raw frame's shape, a JPEG's frame header; read once."""
+        if self.sizes is None:
+            self.sizes = [frame_size(f, f"frames[{i}]") for i, f in enumerate(self.frames)]
+        return self.sizes
 
 
 def jpeg_size(data: bytes) -> tuple[int, int] | None:
@@ -53,22 +60,35 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
     return None
 
 
-def parse_frames(value: Any, views: int) -> list[np.ndarray | bytes]:
+def frame_size(frame: np.ndarray | bytes, name: str) -> tuple[int, int]:
+    """(H, W) of a raw frame, or of a JPEG from its frame header; a JPEG without one is `bad_image`."""
+    if not isinstance(frame, bytes):
+        return frame.shape[0], frame.shape[1]
+    size = jpeg_size(frame)
+    if size is None:
+        raise ProtocolError("bad_image", f"{name} is not decodable JPEG: no frame header (SOF) before its data")
+    return size
+
+
+def parse_frames(value: Any, views: int) -> tuple[list[np.ndarray | bytes], list[tuple[int, int]]]:
+    """The frames of a message, checked for form, and their (H, W) per view."""
     check_type(value, P.F_FRAMES, list)
     if len(value) != views:
         raise ProtocolError("bad_shape", f"frames must hold one frame per view ({views}), got {len(value)}")
     frames: list[np.ndarray | bytes] = []
+    sizes: list[tuple[int, int]] = []
     for i, frame in enumerate(value):
         if isinstance(frame, bytes):
             if not frame.startswith(JPEG_SOI):
                 raise ProtocolError("bad_image", f"frames[{i}] bytes are not JPEG (no FF D8 start marker)")
-            size = jpeg_size(frame)
-            if size is not None and max(size) > MAX_FRAME_SIDE:
+            size = frame_size(frame, f"frames[{i}]")
+            if max(size) > MAX_FRAME_SIDE:
                 raise ProtocolError(
                     "bad_image",
                     f"frames[{i}] is a {size[1]}x{size[0]} JPEG; the largest side accepted is {MAX_FRAME_SIDE} pixels",
                 )
             frames.append(frame)
+            sizes.append(size)
             continue
         if isinstance(frame, list):  # JSON body
             frame = as_array(frame, f"frames[{i}]", np.uint8, (None, None, 3))
@@ -89,13 +109,14 @@ def parse_frames(value: Any, views: int) -> list[np.ndarray | bytes]:
                 f"frames[{i}] must have shape [H, W, 3] (RGB, sides 1..{MAX_FRAME_SIDE}), got {list(frame.shape)}",
             )
         frames.append(frame)
-    return frames
+        sizes.append(frame_size(frame, f"frames[{i}]"))
+    return frames, sizes
 
 
 def parse_step(msg: dict[str, Any], views: int, received: float, opening: bool = False) -> StepRequest:
     """A step message's frames, timestamp, seq and epoch; `opening` for start / re-prompt (no epoch)."""
     where = msg.get(P.F_TYPE, "message")
-    frames = parse_frames(require(msg, P.F_FRAMES, list, where=where), views)
+    frames, sizes = parse_frames(require(msg, P.F_FRAMES, list, where=where), views)
     timestamp = float(require(msg, P.F_TIMESTAMP, (int, float), where=where))
     if not math.isfinite(timestamp):
         raise ProtocolError("bad_field", f"{where} field 'timestamp' must be finite seconds, got {timestamp}")
@@ -108,7 +129,8 @@ def parse_step(msg: dict[str, Any], views: int, received: float, opening: bool =
     rtt = P.optional(msg, P.F_LAST_RTT, (int, float), where=where)
     if rtt is not None and not (math.isfinite(rtt) and rtt >= 0):
         raise ProtocolError("bad_field", f"{where} field {P.F_LAST_RTT!r} must be finite milliseconds >= 0, got {rtt}")
-    return StepRequest(frames, timestamp, seq, epoch, received, msg.get(P.F_ID), None if rtt is None else float(rtt))
+    last_rtt = None if rtt is None else float(rtt)
+    return StepRequest(frames, timestamp, seq, epoch, received, msg.get(P.F_ID), last_rtt, sizes)
 
 
 def parse_geometry(msg: dict[str, Any], views: int) -> tuple[np.ndarray | None, np.ndarray | None]:

@@ -27,7 +27,7 @@ from uss_serve import model_config as mc
 from uss_serve.dead_reckoning import dead_reckon
 from uss_serve.engine import Engine
 from uss_serve.prompt_encoding import EncodedPrompt, PromptSpec, encode
-from uss_serve.step_parsing import StepRequest, jpeg_size
+from uss_serve.step_parsing import StepRequest
 from uss_serve.velocity import VelocityLimits, plan_to_velocity
 
 PRESENCE_THRESHOLD = 0.5  # paper: fall back when every view's presence probability is below this
@@ -40,11 +40,12 @@ def _ms(seconds: float) -> float:
 @dataclass
 class Prepared:
     """A step ready for the graph: its feeds (batch axis of 1) and what `finish` needs. A session waiting for a
-    target has no feeds: its frames are decoded (checked, and shown on the console) but not stepped."""
+    target has no feeds: its frames are checked for form on arrival and shown on the console, not decoded."""
 
     request: StepRequest
     feeds: dict[str, np.ndarray] | None
     timing: dict[str, float]
+    sizes: list[tuple[int, int]]  # (H, W) per view of the request's frames
 
 
 @dataclass
@@ -82,7 +83,6 @@ class TrackState:
         # The operator console: the last stepped frames and reply, the frames a target is being drawn on, the Stop
         # button, and the epoch a console prompt replaced (steps the client sent in it are still taken).
         self.observed: Observed | None = None
-        self.sizes: list[tuple[int, int]] = []  # (H, W) per view of the frames last decoded
         self.pinned: Observed | None = None
         self.console_stop = False
         self.adopted_epoch: int | None = None
@@ -91,27 +91,21 @@ class TrackState:
         self.step_times: collections.deque[float] = collections.deque(maxlen=20)  # server clock, for the FPS
 
     # --- stages ----------------------------------------------------------------------------------------
-    def decode_and_preprocess(
-        self, frames: list[np.ndarray | bytes], timing: dict[str, float]
-    ) -> list[tuple[int, int]]:
-        """Frames -> self.images [1, v, 3, h, w]; returns each view's (H, W).
+    def decode_and_preprocess(self, request: StepRequest, timing: dict[str, float]) -> list[tuple[int, int]]:
+        """The request's frames -> self.images [1, v, 3, h, w]; returns each view's (H, W).
 
         All-JPEG frames take the Rust core's fused path (each view decoded at the smallest DCT scale that still
         covers the model input, then resized): `decode_ms` is then decode and resize together, `preprocess_ms`
         0. Frames with a raw view are decoded, then resized, and timed apart."""
-        pre = self.engine.preprocess
+        pre, frames, sizes = self.engine.preprocess, request.frames, request.frame_sizes()
         if all(isinstance(f, bytes) for f in frames):
-            sizes = [jpeg_size(f) for f in frames]
-            if None not in sizes:
-                t0 = time.perf_counter()
-                try:
-                    core.preprocess_jpeg(
-                        frames, pre.size, pre.mean, pre.std, out=self.images[0], antialias=pre.antialias
-                    )
-                except ValueError as exc:
-                    raise ProtocolError("bad_image", f"frames are not decodable JPEG: {str(exc)[:200]}") from None
-                timing["decode_ms"], timing["preprocess_ms"] = _ms(time.perf_counter() - t0), 0.0
-                return sizes
+            t0 = time.perf_counter()
+            try:
+                core.preprocess_jpeg(frames, pre.size, pre.mean, pre.std, out=self.images[0], antialias=pre.antialias)
+            except ValueError as exc:
+                raise ProtocolError("bad_image", f"frames are not decodable JPEG: {str(exc)[:200]}") from None
+            timing["decode_ms"], timing["preprocess_ms"] = _ms(time.perf_counter() - t0), 0.0
+            return sizes
         t0 = time.perf_counter()
         decoded = []
         for i, frame in enumerate(frames):
@@ -128,7 +122,7 @@ class TrackState:
             raise ProtocolError("bad_image", f"frames cannot be preprocessed: {str(exc)[:200]}") from None
         timing["decode_ms"] = _ms(t1 - t0)
         timing["preprocess_ms"] = _ms(time.perf_counter() - t1)
-        return [(f.shape[0], f.shape[1]) for f in decoded]
+        return sizes
 
     def _feeds(self, prompt_tokens: np.ndarray, prompt_mask: np.ndarray) -> dict[str, np.ndarray]:
         # The anchor slot's age is never read: the graph gives that slot a learned anchor embedding instead.
@@ -166,10 +160,10 @@ class TrackState:
                 f"timestamp {request.timestamp} must be after the last step's {self.timestamp} (seconds, robot clock)",
             )
         timing = {"queue_ms": _ms(started - request.received)}
-        self.sizes = self.decode_and_preprocess(request.frames, timing)
-        if self.prompt is None:  # waiting for a target: nothing to step
-            return Prepared(request, None, timing)
-        return Prepared(request, self._feeds(self.prompt.tokens, self.prompt.mask), timing)
+        if self.prompt is None:  # waiting for a target: nothing is stepped, so nothing is decoded
+            return Prepared(request, None, timing, request.frame_sizes())
+        sizes = self.decode_and_preprocess(request, timing)
+        return Prepared(request, self._feeds(self.prompt.tokens, self.prompt.mask), timing, sizes)
 
     def finish(self, prepared: Prepared, outputs: dict[str, np.ndarray], inference_s: float) -> dict[str, Any]:
         """Postprocess one session's slice of the step outputs (batch axis of 1) into a result message."""
@@ -232,7 +226,7 @@ class TrackState:
             P.R_DROPPED: self.dropped,
             P.R_TIMING: {name: timing.get(name, 0.0) for name in P.TIMING_FIELDS},
         }
-        self.observed = Observed(request.frames, self.sizes, request.seq, request.timestamp, reply)
+        self.observed = Observed(request.frames, prepared.sizes, request.seq, request.timestamp, reply)
         if request.last_rtt_ms is not None:
             self.client_rtt_ms = request.last_rtt_ms
         self.step_times.append(time.perf_counter())
@@ -278,7 +272,7 @@ class TrackState:
         """
         started = time.perf_counter()
         timing = {"queue_ms": _ms(started - request.received)}
-        sizes = self.decode_and_preprocess(request.frames, timing)
+        sizes = self.decode_and_preprocess(request, timing)
         t0 = time.perf_counter()
         prompt = None
         if spec is not None:
@@ -286,14 +280,14 @@ class TrackState:
             prompt = encode(self.engine, spec, sizes[spec.view], frame_tokens)
         prompt_s = time.perf_counter() - t0
 
-        self.prompt, self.sizes = prompt, sizes
+        self.prompt = prompt
         self.prompt_summary = None if spec is None else describe_prompt(spec)
         if intrinsics is not None:
             self._set_geometry(intrinsics, poses, sizes)
         self._clear(new_epoch)
         if prompt is None:
-            return self.finish_waiting(Prepared(request, None, timing))
-        prepared = Prepared(request, self._feeds(prompt.tokens, prompt.mask), timing)
+            return self.finish_waiting(Prepared(request, None, timing, sizes))
+        prepared = Prepared(request, self._feeds(prompt.tokens, prompt.mask), timing, sizes)
         t1 = time.perf_counter()
         outputs = self.engine.step(prepared.feeds)
         reply = self.finish(prepared, outputs, time.perf_counter() - t1)
@@ -316,7 +310,11 @@ class TrackState:
         if self.pinned is None:
             raise ProtocolError("missing_field", "freeze the live view first: the target is drawn on frozen frames")
         pinned, replaced = self.pinned, self.epoch
-        reply = self.open(spec, StepRequest(list(pinned.frames), pinned.timestamp, pinned.seq, None), new_epoch=True)
+        reply = self.open(
+            spec,
+            StepRequest(list(pinned.frames), pinned.timestamp, pinned.seq, None, sizes=pinned.sizes),
+            new_epoch=True,
+        )
         self.adopted_epoch = replaced
         return reply
 

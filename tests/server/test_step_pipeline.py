@@ -120,7 +120,7 @@ def test_frame_checks():
 
     jpeg = simplejpeg.encode_jpeg(np.zeros((33, 47, 3), np.uint8))
     assert jpeg_size(jpeg) == (33, 47)
-    assert parse_frames([jpeg], 1) == [jpeg]
+    assert parse_frames([jpeg], 1) == ([jpeg], [jpeg_size(jpeg)])
     bomb = _claims(jpeg, 5000, 47)
     assert jpeg_size(bomb) == (5000, 47)
     with pytest.raises(ProtocolError, match="largest side"):
@@ -144,14 +144,14 @@ def test_all_jpeg_frames_take_the_fused_scaled_decode(engine):
     views = engine.config.views
     frames = make_frames(views, 7, (480, 640), jpeg_views=range(views))
     timing = {}
-    sizes = st.decode_and_preprocess(frames, timing)
+    sizes = st.decode_and_preprocess(StepRequest(frames, 0.0, 0, None), timing)
     pre = engine.preprocess
     want = core.preprocess_jpeg(frames, pre.size, pre.mean, pre.std, antialias=pre.antialias)
     assert sizes == [(480, 640)] * views and timing["preprocess_ms"] == 0.0
     np.testing.assert_array_equal(st.images[0], want)
     mixed = [core.decode_jpeg(frames[0]), *frames[1:]]
     timing = {}
-    st.decode_and_preprocess(mixed, timing)
+    st.decode_and_preprocess(StepRequest(mixed, 0.0, 0, None), timing)
     assert timing["preprocess_ms"] > 0.0
     decoded = [core.decode_jpeg(f) if isinstance(f, bytes) else f for f in mixed]
     full = core.preprocess(decoded, pre.size, pre.mean, pre.std, antialias=pre.antialias)
