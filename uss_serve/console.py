@@ -57,20 +57,14 @@ _MAX_PROMPT_BYTES = 16 * 1024 * 1024  # a painted mask of a 4K frame as PNG stay
 router = APIRouter(prefix=PREFIX, include_in_schema=False)
 
 
-class ConsoleDenied(Exception):
-    """The console refuses this request: `not_found` off loopback without a token, `unauthorized` otherwise."""
-
-    def __init__(self, error: ProtocolError) -> None:
-        self.error = error
-
-
 def login_cookie(token: str) -> str:
     """The cookie value that proves a login: an HMAC of the token (the token itself never leaves the form)."""
     return hmac.new(token.encode(), b"uss-serve console login", hashlib.sha256).hexdigest()
 
 
 def check_access(request: Request) -> None:
-    """Raise ConsoleDenied unless this request may use the console (module docstring)."""
+    """Raise ProtocolError unless this request may use the console (module docstring): `not_found` off loopback
+    without a token, `unauthorized` without the token."""
     token = request.app.state.settings.token
     if token is None:
         host = request.client.host if request.client else ""
@@ -79,24 +73,19 @@ def check_access(request: Request) -> None:
         except ValueError:
             loopback = host == "localhost"
         if not loopback:
-            raise ConsoleDenied(ProtocolError("not_found", f"no route {PREFIX} (see /docs)"))
+            raise ProtocolError("not_found", f"no route {PREFIX} (see /docs)")
         return
     if bearer_ok(request.headers.get("authorization"), token):
         return
     cookie = request.cookies.get(COOKIE, "")
     if not hmac.compare_digest(cookie.encode(), login_cookie(token).encode()):
-        raise ConsoleDenied(ProtocolError("unauthorized", "log in to the console with the server's token"))
+        raise ProtocolError("unauthorized", "log in to the console with the server's token")
 
 
 def _check_post(request: Request) -> None:
     check_access(request)
     if request.headers.get(CSRF_HEADER) != "1":
-        err = ProtocolError("unauthorized", f"console requests that change anything need {CSRF_HEADER}: 1")
-        raise ConsoleDenied(err)
-
-
-def _error(err: ProtocolError) -> JSONResponse:
-    return JSONResponse(err.to_message(), status_code=err.http_status)
+        raise ProtocolError("unauthorized", f"console requests that change anything need {CSRF_HEADER}: 1")
 
 
 def _ops(request: Request) -> ProtocolOperations:
@@ -119,9 +108,9 @@ def _page(name: str, status: int = 200, **fill: str) -> HTMLResponse:
 async def console_page(request: Request) -> Response:
     try:
         check_access(request)
-    except ConsoleDenied as denied:
-        if denied.error.code == "not_found":
-            return _error(denied.error)
+    except ProtocolError as denied:
+        if denied.code == "not_found":
+            raise
         return _page("login.html", status=401, message="")
     return _page("index.html")
 
@@ -238,9 +227,5 @@ async def release(request: Request, session_id: str) -> Response:
 
 
 def install(app) -> None:
-    """The console's routes, and its refusals answered as {code, message} (the login page for the page itself)."""
+    """The console's routes; their refusals are the protocol's errors, answered by the app's own handler."""
     app.include_router(router)
-
-    @app.exception_handler(ConsoleDenied)
-    async def denied(request: Request, exc: ConsoleDenied):
-        return _error(exc.error)
