@@ -7,6 +7,7 @@ from __future__ import annotations
 import pytest
 import torch
 import uss_sim  # noqa: F401  (before anything imports mujoco: it selects the offscreen backend)
+from small_model import SMALL_CONFIG
 from uss_export import data as D
 from uss_export.feature_cache import EncoderFeatureCache, encoder_fingerprint
 from uss_export.model import USS
@@ -17,23 +18,7 @@ from uss_sim.dataset_cli import main as sim_data_main
 
 from uss_serve import model_config as mc
 
-CFG = mc.get_config("tiny").replace(
-    vision=mc.VisionConfig(image_size=64, patch_size=16, width=64, layers=2, heads=2),
-    text=mc.TextConfig(width=32, layers=1, heads=2, output_dim=32),
-    dim=64,
-    prompt_dim=64,
-    num_queries=4,
-    memory_length=2,
-    memory_heads=2,
-    fusion_heads=2,
-    decoder_heads=2,
-    wm_heads=2,
-    wm_ffn=128,
-    depth_bins=8,
-    mask_channels=4,
-    point_box_px=20.0,
-    petr_on_tokens=True,
-)
+CFG = SMALL_CONFIG.replace(petr_on_tokens=True)
 OBJECTIVE = Objective(lambda_token=1.0, lambda_attn=0.5, lambda_pos=1.0)  # every term the default trains with
 
 

@@ -9,6 +9,7 @@ import math
 
 import pytest
 import torch
+from small_model import SMALL_CONFIG
 from uss_export.losses import presence_loss, waypoint_loss
 from uss_export.model import USS
 from uss_export.optimisation import apply_freezing, build_optimizer, cosine_schedule, param_groups, train_step
@@ -19,24 +20,7 @@ from uss_export.window_objective import window_loss
 
 from uss_serve import model_config as mc
 
-SMALL = mc.get_config("tiny").replace(
-    name="small",
-    vision=mc.VisionConfig(image_size=64, patch_size=16, width=64, layers=2, heads=2),
-    text=mc.TextConfig(width=32, layers=1, heads=2, output_dim=32),
-    dim=64,
-    prompt_dim=64,
-    num_queries=4,
-    num_waypoints=4,
-    memory_length=2,
-    memory_heads=2,
-    fusion_heads=2,
-    decoder_heads=2,
-    wm_heads=2,
-    wm_ffn=128,
-    depth_bins=8,
-    mask_channels=4,
-    point_box_px=20.0,
-)
+SMALL = SMALL_CONFIG.replace(name="small", num_waypoints=4)
 PAPER = Objective()  # the paper's three terms, world model included
 OPTIMISER = Optimiser()  # appendix B: one trainable encoder block, backbone at 0.1 x lr
 LR = 3e-4

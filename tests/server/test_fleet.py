@@ -75,15 +75,21 @@ def _frames(views):
     return make_frames(views, 0, (60, 80))
 
 
-def killed_replica_run(fleet, views, tmp_path, seconds: float = 10.0):
-    """Six robots streaming at 10 Hz through the balancer; replica r1 killed with SIGKILL once all stream.
-    Returns (when it was killed, the robots' runs)."""
+def _kill_r1_under_robots(fleet, views, tmp_path, seconds: float) -> tuple[Robots, float]:
+    """Six robots streaming at 10 Hz through the balancer for `seconds`; replica r1 killed with SIGKILL once all
+    stream. Returns (the robots, when r1 was killed)."""
     lb, servers = fleet
     robots = Robots(f"ws://127.0.0.1:{lb.port}", 6, image_folders(tmp_path / "frames", views), tmp_path, seconds)
     robots.start().wait_streaming()
     killed_at = time.monotonic()
     servers["r1"].proc.kill()
     servers["r1"].proc.wait()
+    return robots, killed_at
+
+
+def killed_replica_run(fleet, views, tmp_path, seconds: float = 10.0):
+    """Replica r1 killed under six robots. Returns (when it was killed, the robots' runs)."""
+    robots, killed_at = _kill_r1_under_robots(fleet, views, tmp_path, seconds)
     assert robots.join(seconds + 60) == [0] * 6  # every robot ran to its end: none was lost
     return killed_at, robots.runs()
 
@@ -112,12 +118,8 @@ def test_a_killed_replica_loses_no_robot(fleet, views, tmp_path):
 def rolling_run(fleet, views, tmp_path, stack, seconds: float = 40.0):
     """The killed-replica run, then the replica replaced on its port and the other one drained with SIGTERM.
     Returns (when r1 was killed, when r2 was told to drain, the robots' runs, r2's exit code)."""
-    lb, servers = fleet
-    robots = Robots(f"ws://127.0.0.1:{lb.port}", 6, image_folders(tmp_path / "frames", views), tmp_path, seconds)
-    robots.start().wait_streaming()
-    killed_at = time.monotonic()
-    servers["r1"].proc.kill()
-    servers["r1"].proc.wait()
+    _, servers = fleet
+    robots, killed_at = _kill_r1_under_robots(fleet, views, tmp_path, seconds)
     stack.enter_context(ServerProcess("--replica", "r1", "--port", str(servers["r1"].port)))
     time.sleep(1.5)  # the balancer's health check has seen it (every 500 ms, up after one success)
     drained_at = time.monotonic()
