@@ -112,7 +112,8 @@ class ServerProcess:
                     self.host, self.port = match.group(1), int(match.group(2))
                     ready.set()
 
-        threading.Thread(target=pump, daemon=True).start()
+        self._pump = threading.Thread(target=pump, daemon=True)
+        self._pump.start()
         deadline = time.monotonic() + START_TIMEOUT_S
         while not ready.wait(0.1):
             if self.proc.poll() is not None or time.monotonic() > deadline:
@@ -124,6 +125,12 @@ class ServerProcess:
         self.stop()
         if any("ERROR" in line or "Traceback" in line for line in self.lines):
             print("uss-serve output:\n" + "\n".join(self.lines[-200:]))  # shown by pytest with a failure
+
+    def wait(self, timeout: float) -> int:
+        """Wait for the process to exit by itself; returns its exit code once every line it printed is in `lines`."""
+        code = self.proc.wait(timeout=timeout)
+        self._pump.join(timeout)
+        return code
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:

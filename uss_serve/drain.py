@@ -2,11 +2,13 @@
 
 1. Readiness turns 503 and new sessions and connections are refused (`not_ready`): the balancer's health
    check takes the replica out of rotation, and a handshake refused with 503 is retried on another replica.
-2. Every WebSocket client that speaks protocol version 2 is sent `move {reason, deadline_s}`: it opens a new
-   session elsewhere (through the balancer) while this connection still steps its frames, then closes here.
-3. Steps go on until every connection has gone and no session has an operation in flight, or until
-   `--drain-timeout` seconds have passed; then uvicorn shuts down as on any exit (a version-1 client, which
-   was told nothing, then reconnects and re-creates its session as after any lost server).
+2. Every WebSocket client that speaks protocol version 2 is sent `move {reason, deadline_s}`, and every HTTP
+   step reply carries the same notice as its `move` field: the client opens a new session elsewhere (through
+   the balancer) while this server still steps its frames, then closes the one here.
+3. Steps go on until every connection has gone, every session opened over HTTP is closed and no session has
+   an operation in flight, or until `--drain-timeout` seconds have passed; then uvicorn shuts down as on any
+   exit (a version-1 WebSocket client, which was told nothing, then reconnects and re-creates its session as
+   after any lost server; an HTTP client that ignores the notice finds the server gone).
 
 A second SIGTERM, or SIGINT, exits at once, as uvicorn does.
 """
@@ -21,7 +23,6 @@ from types import FrameType
 
 import uvicorn
 from fastapi import FastAPI
-from uss_client import protocol as P
 
 from uss_serve.protocol_operations import ProtocolOperations
 
@@ -31,18 +32,22 @@ POLL_S = 0.05  # how often the drain looks whether the clients have gone
 
 async def drain(ops: ProtocolOperations, timeout: float) -> None:
     """Steps 1-3 above; returns when the server may exit."""
-    ops.draining = True
+    end = time.monotonic() + timeout
+    ops.drain_ends, ops.draining = end, True
     ops.metrics.ready.set(0)
-    notice = {P.F_TYPE: P.MOVE, "reason": "draining", "deadline_s": timeout}
     told = 0
     for connection in list(ops.connections):
         if connection.version >= 2:
-            connection.tell(dict(notice))
+            connection.tell(ops.move_notice())
             told += 1
     log.warning("draining: told %d of %d connections to move; exiting within %g s", told, len(ops.connections), timeout)
-    end = time.monotonic() + timeout
-    while time.monotonic() < end and (ops.connections or ops.sessions.any_busy):
+    while time.monotonic() < end and (ops.connections or ops.sessions.any_busy or ops.sessions.any_over_http):
         await asyncio.sleep(POLL_S)
+    if ops.connections or ops.sessions.any_over_http:
+        left = len(ops.connections), ops.sessions.count
+        log.warning("drained: timed out with %d connections and %d sessions left", *left)
+    else:
+        log.warning("drained: every client has moved")
 
 
 class DrainingServer(uvicorn.Server):

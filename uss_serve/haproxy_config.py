@@ -6,9 +6,10 @@ A session lives in one replica's process (its memory bank), so the balancer rout
 - every later call goes to the replica its id names: ids are `REPLICA-hex` (`uss-serve --replica`), read
   from the path of HTTP calls (`/v1/sessions/ID/...`) and from the `X-USS-Session-Id` header of a
   WebSocket handshake that will resume (`uss_client.connection` sends it on every reconnect);
-- a replica whose `/v2/health/ready` is not 200 takes no new sessions, and a connection that cannot be
-  made is sent to another replica at once (`option redispatch`): a robot whose replica died lands on a live
-  one, where its client re-creates the session.
+- a replica whose `/v2/health/ready` is not 200 takes no new sessions but still gets the calls of the
+  sessions it holds (`option persist`: a draining replica serves them until its clients have moved), and a
+  connection that cannot be made is sent to another replica at once (`option redispatch`): a robot whose
+  replica died lands on a live one, where its client re-creates the session.
 
 `deploy/haproxy.cfg` is `render()` for two replicas on 8001 and 8002 behind 8000 (a test keeps them equal).
 """
@@ -59,7 +60,10 @@ backend replicas
     option httpchk GET /v2/health/ready
     http-check expect status 200
     # The replica a session lives on: its id's prefix, from the path of an HTTP call on the session or the
-    # header of a WebSocket handshake that resumes it. A rule naming a replica that is down is skipped.
+    # header of a WebSocket handshake that resumes it. Such a call goes there even when its health check
+    # fails (`option persist`): a draining replica still serves the sessions it holds. One that cannot be
+    # reached (killed) is redispatched to a live replica, where the client re-creates its session.
+    option persist
     http-request set-var(txn.replica) path,field(4,/),field(1,-) if {{ path_beg /v1/sessions/ }}
     http-request set-var(txn.replica) req.hdr(x-uss-session-id),field(1,-) if {{ req.hdr(x-uss-session-id) -m found }}
 {routes}

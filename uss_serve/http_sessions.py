@@ -71,7 +71,8 @@ def _session(request: Request, session_id: str, secret: str | None) -> Session:
 async def create_session(request: Request) -> Response:
     received = time.perf_counter()
     msg = await read_message(request, P.START)
-    _, reply = await _ops(request).start(msg, received)
+    session, reply = await _ops(request).start(msg, received)
+    session.over_http = True
     return encode_reply(request, reply, status=201)
 
 
@@ -79,13 +80,19 @@ async def create_session(request: Request) -> Response:
     P.HTTP_SESSIONS + "/{session_id}/step",
     openapi_extra=_BODY_DOC,
     responses=_ERRORS,
-    summary="Step: frames -> waypoints, presence, velocity (or a dropped notice)",
+    summary="Step: frames -> waypoints, presence, velocity (or a dropped notice); while the server drains, with a "
+    "move notice",
 )
 async def step_session(request: Request, session_id: str, secret: str | None = SecretHeader) -> Response:
     received = time.perf_counter()
     session = _session(request, session_id, secret)
     msg = await read_message(request, P.STEP)
-    return encode_reply(request, await _ops(request).step(session, msg, received))
+    ops = _ops(request)
+    reply = await ops.step(session, msg, received)
+    notice = ops.move_notice()  # a draining server: the client opens its session elsewhere and closes this one
+    if notice is not None:
+        reply = {**reply, P.R_MOVE: notice}
+    return encode_reply(request, reply)
 
 
 @router.post(

@@ -58,11 +58,12 @@ def _message(kind: str, properties: dict[str, Any], required: list[str], doc: st
 
 
 def _reply(kind: str, properties: dict[str, Any], doc: str) -> dict[str, Any]:
+    """A reply's schema: every property is sent, except the move notice a draining server adds to step replies."""
     return {
         "type": "object",
         "description": doc,
         "properties": {P.F_TYPE: {"const": kind}, **properties},
-        "required": [P.F_TYPE, *properties],
+        "required": [P.F_TYPE, *(name for name in properties if name != P.R_MOVE)],
     }
 
 
@@ -103,6 +104,7 @@ def component_schemas(views: int) -> dict[str, dict[str, Any]]:
         },
         P.R_DROPPED: {"type": "integer"},
         P.R_TIMING: timing,
+        P.R_MOVE: _ref("Move"),
     }
     prompt_type = {"enum": list(P.PROMPT_TYPES)}
     return {
@@ -220,8 +222,19 @@ def _reply_schemas(result: dict, prompt_type: dict) -> dict[str, dict[str, Any]]
         "Result": _reply(P.RESULT, result, "one step's plan and command"),
         "Dropped": _reply(
             P.DROPPED,
-            {P.F_SEQ: {"type": "integer"}, P.F_EPOCH: {"type": "integer"}, P.R_DROPPED: {"type": "integer"}},
+            {
+                P.F_SEQ: {"type": "integer"},
+                P.F_EPOCH: {"type": "integer"},
+                P.R_DROPPED: {"type": "integer"},
+                P.R_MOVE: _ref("Move"),
+            },
             "a newer step of the session overtook this one before it was stepped",
+        ),
+        "Move": _reply(
+            P.MOVE,
+            {"reason": {"const": "draining"}, "deadline_s": {"type": "number", "minimum": 0}},
+            "only in a step reply while the server drains: open the session elsewhere (a new POST /v1/sessions "
+            "through the balancer) within deadline_s seconds and close this one",
         ),
         "Session": _reply(
             P.SESSION,

@@ -8,6 +8,7 @@ resuming need no model work; the transports do them on `sessions` directly.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -43,6 +44,7 @@ class ProtocolOperations:
         self.tokenizer = ClipTokenizer(context_length=engine.config.text.context_length)
         self.ready = False
         self.draining = False  # set by a SIGTERM (uss_serve.drain): no new sessions, sessions open go on
+        self.drain_ends: float | None = None  # time.monotonic() by which a draining server exits
         self.connections: set = set()  # the open WebSocket connections, told to move when draining
 
     def require_ready(self) -> None:
@@ -54,6 +56,13 @@ class ProtocolOperations:
         self.require_ready()
         if self.draining:
             raise ProtocolError("not_ready", "this server is draining: it takes no new sessions; open one elsewhere")
+
+    def move_notice(self) -> dict[str, Any] | None:
+        """While draining, the `move` notice: sent to each WebSocket client once, carried by every HTTP step reply."""
+        if not self.draining or self.drain_ends is None:
+            return None
+        left = max(0.0, self.drain_ends - time.monotonic())
+        return {P.F_TYPE: P.MOVE, "reason": "draining", "deadline_s": round(left, 3)}
 
     def metadata(self, version: int = P.PROTOCOL_VERSION) -> dict[str, Any]:
         """What a client needs to know before it sends anything (first WS message; GET /v1/model)."""

@@ -51,6 +51,7 @@ class Session:
         self.id = secrets.token_hex(8) if replica is None else f"{replica}-{secrets.token_hex(8)}"
         self.secret = secrets.token_urlsafe(24)
         self.owner: object | None = None  # the WebSocket connection bound to it, if any
+        self.over_http = False  # opened by POST /v1/sessions: a draining server waits for it to move (close)
         self.last_active = time.monotonic()
         self.closed = False
         self.created = time.time()  # wall clock, for the console's list

@@ -85,6 +85,11 @@ class SessionManager:
         """Whether some session has an operation queued or running (a drain waits for it)."""
         return any(session.busy for session in self._sessions.values())
 
+    @property
+    def any_over_http(self) -> bool:
+        """Whether a session opened over HTTP is still open (a drain waits for its client to move and close it)."""
+        return any(session.over_http for session in self._sessions.values())
+
     async def open(
         self,
         spec: PromptSpec | None,

@@ -7,13 +7,20 @@
 
 One keep-alive connection per client (one per thread). The same messages as the WebSocket; errors come back
 as ProtocolError with the server's code.
+
+A draining server (docs/FLEET.md) adds a `move` notice to its step replies. The client then opens a new session
+from the frames and prompt it started with, on a thread and a connection of its own (through the balancer, to
+a replica that is not draining), while its steps go on here; the first step after that session is open goes to
+it, and the old session is closed.
 """
 
 from __future__ import annotations
 
 import http.client
+import threading
 import time
 import urllib.parse
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -32,16 +39,37 @@ def http_base(url: str) -> tuple[str, str, int]:
     return scheme, parsed.hostname, parsed.port or (443 if scheme == "https" else 80)
 
 
+MOVE_RETRY_S = 0.1  # between starts refused while the balancer still sends new sessions to the draining replica
+
+
+@dataclass(frozen=True)
+class _Opening:
+    """What the session was started with: a moved session is opened from it again."""
+
+    prompt: dict[str, Any]
+    frames: list
+    timestamp: float
+    intrinsics: np.ndarray | None
+    poses: np.ndarray | None
+
+
 class HttpSessionClient:
-    def __init__(self, url: str, token: str | None = None, timeout: float = 30.0) -> None:
+    def __init__(self, url: str, token: str | None = None, timeout: float = 30.0, follow_moves: bool = True) -> None:
+        self.url = url
         self.scheme, self.host, self.port = http_base(url)
         self.token = token
         self.timeout = timeout
+        self.follow_moves = follow_moves
         self.session_id: str | None = None
         self.secret: str | None = None
         self.epoch = 0
         self.seq = 0
+        self.moves = 0  # sessions moved to another server because the one they were on was draining
+        self.move_error: ProtocolError | OSError | None = None  # why the last move failed, if it did
         self._conn: http.client.HTTPConnection | None = None
+        self._opening: _Opening | None = None
+        self._mover: threading.Thread | None = None
+        self._moved: HttpSessionClient | None = None  # the session opened elsewhere, once the mover has it
 
     def _connection(self) -> http.client.HTTPConnection:
         if self._conn is None:
@@ -96,17 +124,55 @@ class HttpSessionClient:
         self.session_id, self.secret = reply[P.F_SESSION_ID], reply[P.F_SECRET]
         self.epoch = reply.get(P.F_EPOCH, 0)
         self.seq = reply.get("result", {}).get(P.F_SEQ, 0)
+        self._opening = _Opening(prompt, list(frames), timestamp, intrinsics, poses)
         return reply
 
     def step(self, frames: list[np.ndarray | bytes], timestamp: float | None = None) -> dict[str, Any]:
         """A result or a dropped notice; raises ProtocolError for an error reply."""
+        if self._moved is not None:
+            self._finish_move()
         self.seq += 1
         ts = time.monotonic() if timestamp is None else timestamp
         path = f"{P.HTTP_SESSIONS}/{self.session_id}/step"
         _, reply = self.request("POST", path, P.step_message(frames, ts, self.seq, self.epoch))
         P.raise_if_error(reply)
         self.epoch = reply.get(P.F_EPOCH, self.epoch)
+        notice = reply.get(P.R_MOVE)
+        if notice is not None and self.follow_moves and self._opening is not None and self._mover is None:
+            deadline = time.monotonic() + float(notice.get("deadline_s", 0.0))
+            self._mover = threading.Thread(target=self._open_elsewhere, args=(deadline,), daemon=True)
+            self._mover.start()
         return reply
+
+    def _open_elsewhere(self, deadline: float) -> None:
+        """On the mover thread: the same opening through a new connection, retried while the balancer still
+        routes new sessions to a replica that refuses them (`not_ready`, `too_many_sessions`)."""
+        other = HttpSessionClient(self.url, self.token, self.timeout, self.follow_moves)
+        o = self._opening
+        while True:
+            try:
+                other.start(o.prompt, o.frames, o.timestamp, o.intrinsics, o.poses)
+                self._moved = other
+                return
+            except ProtocolError as err:
+                if err.code not in ("not_ready", "too_many_sessions") or time.monotonic() + MOVE_RETRY_S > deadline:
+                    self.move_error = err
+                    return
+            except OSError as err:
+                self.move_error = err
+                return
+            time.sleep(MOVE_RETRY_S)
+
+    def _finish_move(self) -> None:
+        """Go on with the session opened elsewhere and close the old one (its server is leaving anyway)."""
+        other, self._moved, self._mover = self._moved, None, None
+        try:
+            self.close()
+        except (ProtocolError, OSError):
+            pass  # the draining server may be gone already: nothing of the old session is needed
+        self.session_id, self.secret, self.epoch, self.seq = other.session_id, other.secret, other.epoch, other.seq
+        self._conn, other._conn = other._conn, None
+        self.moves += 1
 
     def close(self) -> None:
         try:

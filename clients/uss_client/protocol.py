@@ -114,6 +114,7 @@ R_TIMING = "server_timing"  # {name: milliseconds}, see TIMING_FIELDS
 R_HOLD = "hold"  # None, or why the velocity is held at zero: HOLD_NO_TARGET or HOLD_CONSOLE_STOP
 HOLD_NO_TARGET = "no_target"  # (version 3) the session was started without a prompt and waits for the console
 HOLD_CONSOLE_STOP = "console_stop"  # the operator pressed Stop on the console; the model still steps
+R_MOVE = "move"  # over HTTP, only while the server drains: the `move` notice, {type, reason, deadline_s}
 
 # --- timing (milliseconds, measured on the server's clock only) --------------------------------------------
 TIMING_FIELDS = (

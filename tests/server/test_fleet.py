@@ -10,6 +10,7 @@ import contextlib
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -19,6 +20,8 @@ from fleet_harness import HAPROXY, Robots, image_folders
 from server_harness import ServerProcess, free_port, http_post, make_frames, model_file
 from uss_client import protocol as P
 from uss_client.connection import Opening, SessionClient
+from uss_client.http_client import HttpSessionClient
+from uss_client.protocol import ProtocolError
 
 from uss_serve.haproxy_config import local_replicas, render
 
@@ -115,25 +118,62 @@ def test_a_killed_replica_loses_no_robot(fleet, views, tmp_path):
         assert not [e for e in run.events("watchdog") if e["reason"].startswith("link down")]
 
 
+class HttpRobot(threading.Thread):
+    """A robot on the HTTP routes (`HttpSessionClient`), stepping at 10 Hz through the balancer until stopped;
+    keeps (time, session id) of every reply and the errors."""
+
+    def __init__(self, url: str, views: int) -> None:
+        super().__init__(daemon=True)
+        self.client = HttpSessionClient(url, timeout=5)
+        self.views = views
+        self.replies: list[tuple[float, str]] = []
+        self.errors: list[str] = []
+        self.stop = threading.Event()
+        o = _opening(views, 99)
+        self.client.start(o.prompt, o.frames, o.timestamp)
+
+    def run(self) -> None:
+        t = 0.0
+        while not self.stop.wait(0.1):
+            t += 0.1
+            try:
+                self.client.step(_frames(self.views), t)
+                self.replies.append((time.monotonic(), self.client.session_id))
+            except (ProtocolError, OSError) as err:
+                self.errors.append(repr(err))
+
+
 def rolling_run(fleet, views, tmp_path, stack, seconds: float = 40.0):
-    """The killed-replica run, then the replica replaced on its port and the other one drained with SIGTERM.
-    Returns (when r1 was killed, when r2 was told to drain, the robots' runs, r2's exit code)."""
-    _, servers = fleet
+    """The killed-replica run, then the replica replaced on its port and the other one drained with SIGTERM,
+    with one more robot on the HTTP routes, started on r2 when it was the only replica. Returns (when r1 was
+    killed, when r2 was told to drain, the robots' runs, r2's exit code, the HTTP robot)."""
+    lb, servers = fleet
     robots, killed_at = _kill_r1_under_robots(fleet, views, tmp_path, seconds)
+    http_robot = HttpRobot(lb.http, views)
+    http_robot.start()
+    stack.callback(http_robot.stop.set)
     stack.enter_context(ServerProcess("--replica", "r1", "--port", str(servers["r1"].port)))
     time.sleep(1.5)  # the balancer's health check has seen it (every 500 ms, up after one success)
     drained_at = time.monotonic()
     servers["r2"].proc.terminate()  # SIGTERM: drain
-    exit_code = servers["r2"].proc.wait(timeout=60)
+    exit_code = servers["r2"].wait(timeout=60)
     assert robots.join(seconds + 60) == [0] * 6  # every robot ran to its end: none was lost
-    return killed_at, drained_at, robots.runs(), exit_code
+    http_robot.stop.set()
+    http_robot.join(10)
+    return killed_at, drained_at, robots.runs(), exit_code, http_robot
 
 
 @needs_haproxy
 def test_a_drained_replica_moves_its_robots_without_stopping_them(fleet, views, tmp_path):
     with contextlib.ExitStack() as stack:
-        killed_at, drained_at, runs, exit_code = rolling_run(fleet, views, tmp_path, stack)
+        killed_at, drained_at, runs, exit_code, http_robot = rolling_run(fleet, views, tmp_path, stack)
     assert exit_code in (0, -signal.SIGTERM)  # it exited by itself once its clients had gone
+    # The HTTP robot was told to move in a step reply, opened its session on the replacement and went on there.
+    moved = (http_robot.client.moves, http_robot.client.move_error, http_robot.errors[-3:])
+    assert http_robot.client.moves == 1 and not http_robot.errors, moved
+    # It did not wait out its drain timeout: the HTTP session was moved and closed, as the WebSockets were.
+    assert any("drained: every client has moved" in line for line in fleet[1]["r2"].lines), fleet[1]["r2"].lines[-20:]
+    assert http_robot.replies[0][1].startswith("r2-") and http_robot.replies[-1][1].startswith("r1-")
     drained = [run for run in runs if run.replica_at(drained_at) == "r2"]
     assert len(drained) == 6  # after the kill every robot was on r2
     for run in drained:
@@ -144,6 +184,28 @@ def test_a_drained_replica_moves_its_robots_without_stopping_them(fleet, views, 
         # Moved, not lost: the link to the draining replica never dropped under the robot.
         assert not [e for e in run.events("watchdog") if e["t"] > drained_at and e["reason"].startswith("link")]
         assert not [e for e in run.events("link_down") if e["t"] > drained_at]
+
+
+@needs_haproxy
+def test_a_draining_replica_still_serves_its_http_sessions_and_tells_them_to_move(fleet, views):
+    lb, servers = fleet
+    clients = [HttpSessionClient(lb.http, timeout=10, follow_moves=False) for _ in range(2)]
+    for i, c in enumerate(clients):  # leastconn spreads them over the two replicas
+        o = _opening(views, i)
+        c.start(o.prompt, o.frames, o.timestamp)
+    (on_r2,) = [c for c in clients if c.session_id.startswith("r2-")]
+    servers["r2"].proc.terminate()  # SIGTERM: drain
+    time.sleep(1.5)  # the balancer's health check now finds r2 not ready (every 500 ms, down after 2 failures)
+    # The session's calls still reach r2, whose step replies say where it stands: draining, move elsewhere.
+    reply = on_r2.step(_frames(views), 1.0)
+    assert reply[P.F_TYPE] == P.RESULT and reply[P.R_MOVE]["reason"] == "draining", reply
+    assert 0 < reply[P.R_MOVE]["deadline_s"] < 10
+    assert servers["r2"].proc.poll() is None  # it waits for its HTTP session, as for a connected client
+    on_r2.close()
+    assert servers["r2"].wait(timeout=30) in (0, -signal.SIGTERM)
+    assert any("drained: every client has moved" in line for line in servers["r2"].lines), servers["r2"].lines[-5:]
+    for c in clients:
+        c.close()
 
 
 @needs_haproxy

@@ -75,7 +75,7 @@ def test_rolling_restart_stops(fleet, tmp_path):
     how long each lasted (until the robot's next result), and how soon each robot had moved."""
     views = model_config(model_file()).views
     with contextlib.ExitStack() as stack:
-        _, drained_at, runs, _ = rolling_run(fleet, views, tmp_path, stack)
+        _, drained_at, runs, _, _ = rolling_run(fleet, views, tmp_path, stack)
     moved = [next(e["t"] for e in run.events("moved")) - drained_at for run in runs]
 
     def stops(begin: float, end: float) -> dict:
