@@ -157,8 +157,6 @@ class Baseline:
             "poses": np.tile(np.array([0, 0, 0, 1, 0, 0, 0], np.float32), (1, v, 1)),
             "geometry_valid": np.zeros(1, bool),
         }
-        if self.cfg.get("command_input"):  # the previous velocity command; its value does not change the cost
-            feeds["last_command"] = np.zeros((1, 3), np.float32)
         pre = self.pre
         antialias = pre.get("resize") == "bilinear-antialias"
         bank = self.core.MemoryBank(v, s - 1, p, c, "float32")

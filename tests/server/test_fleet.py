@@ -78,11 +78,11 @@ def _frames(views):
     return make_frames(views, 0, (60, 80))
 
 
-def _kill_r1_under_robots(fleet, views, tmp_path, seconds: float) -> tuple[Robots, float]:
-    """Six robots streaming at 10 Hz through the balancer for `seconds`; replica r1 killed with SIGKILL once all
-    stream. Returns (the robots, when r1 was killed)."""
+def _kill_r1_under_robots(fleet, views, tmp_path, seconds: float, count: int = 6) -> tuple[Robots, float]:
+    """`count` robots streaming at 10 Hz through the balancer for `seconds`; replica r1 killed with SIGKILL once
+    all stream. Returns (the robots, when r1 was killed)."""
     lb, servers = fleet
-    robots = Robots(f"ws://127.0.0.1:{lb.port}", 6, image_folders(tmp_path / "frames", views), tmp_path, seconds)
+    robots = Robots(f"ws://127.0.0.1:{lb.port}", count, image_folders(tmp_path / "frames", views), tmp_path, seconds)
     robots.start().wait_streaming()
     killed_at = time.monotonic()
     servers["r1"].proc.kill()
@@ -143,12 +143,12 @@ class HttpRobot(threading.Thread):
                 self.errors.append(repr(err))
 
 
-def rolling_run(fleet, views, tmp_path, stack, seconds: float = 40.0):
+def rolling_run(fleet, views, tmp_path, stack, seconds: float = 40.0, count: int = 6):
     """The killed-replica run, then the replica replaced on its port and the other one drained with SIGTERM,
     with one more robot on the HTTP routes, started on r2 when it was the only replica. Returns (when r1 was
     killed, when r2 was told to drain, the robots' runs, r2's exit code, the HTTP robot)."""
     lb, servers = fleet
-    robots, killed_at = _kill_r1_under_robots(fleet, views, tmp_path, seconds)
+    robots, killed_at = _kill_r1_under_robots(fleet, views, tmp_path, seconds, count)
     http_robot = HttpRobot(lb.http, views)
     http_robot.start()
     stack.callback(http_robot.stop.set)
@@ -157,7 +157,7 @@ def rolling_run(fleet, views, tmp_path, stack, seconds: float = 40.0):
     drained_at = time.monotonic()
     servers["r2"].proc.terminate()  # SIGTERM: drain
     exit_code = servers["r2"].wait(timeout=60)
-    assert robots.join(seconds + 60) == [0] * 6  # every robot ran to its end: none was lost
+    assert robots.join(seconds + 60) == [0] * count  # every robot ran to its end: none was lost
     http_robot.stop.set()
     http_robot.join(10)
     return killed_at, drained_at, robots.runs(), exit_code, http_robot

@@ -70,12 +70,14 @@ def test_prompt_encoding_share_of_a_start(fleet):
 
 @pytest.mark.bench
 @needs_haproxy
-def test_rolling_restart_stops(fleet, tmp_path):
-    """Replica r1 killed and replaced, then r2 drained: each robot's watchdog stops after the drain began, with
-    how long each lasted (until the robot's next result), and how soon each robot had moved."""
+@pytest.mark.parametrize("robots", [4, 6])
+def test_rolling_restart_stops(fleet, tmp_path, robots):
+    """Replica r1 killed and replaced, then r2 drained, under `robots` robots (all on one replica in between: on
+    a 2-core host 4 are within its capacity, 6 are not): each robot's watchdog stops in the 5 s before and after
+    the drain began, with how long each lasted (until the robot's next result), and how soon each had moved."""
     views = model_config(model_file()).views
     with contextlib.ExitStack() as stack:
-        _, drained_at, runs, _, _ = rolling_run(fleet, views, tmp_path, stack)
+        _, drained_at, runs, _, _ = rolling_run(fleet, views, tmp_path, stack, count=robots)
     moved = [next(e["t"] for e in run.events("moved")) - drained_at for run in runs]
 
     def stops(begin: float, end: float) -> dict:
@@ -95,6 +97,7 @@ def test_rolling_restart_stops(fleet, tmp_path):
     print(
         json.dumps(
             {
+                "robots": robots,
                 "moved_after_s": sorted(moved),
                 "before_drain": stops(drained_at - window, drained_at),
                 "during_drain": stops(drained_at, drained_at + window),
