@@ -8,7 +8,11 @@ import sys
 import pytest
 
 
+@pytest.hookimpl(tryfirst=True)
 def pytest_configure(config: pytest.Config) -> None:
+    # Benchmarks time one thing at a time and print their figures (-s): no parallel workers for them.
+    if "bench" in (config.getoption("-m") or "") and hasattr(config.option, "numprocesses"):
+        config.option.numprocesses, config.option.dist = 0, "no"
     # Every `python -m ...` a test starts runs from the checkout: keep the working directory off its sys.path
     # (as `python -P` does) so that it imports the installed packages, as a user's would, not the source tree.
     os.environ["PYTHONSAFEPATH"] = "1"
