@@ -1,14 +1,14 @@
-"""A recipe run from nothing into one folder: data -> encoder -> base -> DAgger round -> final -> a second
-DAgger round -> final2 -> export.
+"""A recipe run from nothing into one folder: data -> encoder -> base -> DAgger rounds -> export.
 
     OUT/data/          the teacher's episodes (uss-sim-data), one index per split
     OUT/vision/        the image encoder's released weights (encoder.pt)
-    OUT/base/uss.pt    the first imitation stage, and its export base/uss-tiny.onnx for the DAgger round
+    OUT/base/uss.pt    the first imitation stage, and its export base/uss-tiny.onnx for the first DAgger round
     OUT/dagger/        the base model's rollouts through a real uss-serve, labelled by the teacher
-    OUT/final/uss.pt   the second stage (from base), on the teacher's episodes and those rollouts
+    OUT/final/uss.pt   the first round's stage (from base), on the teacher's episodes and those rollouts
     OUT/dagger2/       the final model's rollouts (its export final/uss-tiny.onnx drives), labelled the same way
-    OUT/final2/uss.pt  the third stage (from final), on the teacher's episodes and the second round's rollouts
-    OUT/export/        the model to serve: MODEL.onnx, MODEL.text.onnx, MODEL.prompt.onnx
+    OUT/final2/uss.pt  the second round's stage (from final), on the teacher's episodes and the round's rollouts
+    ...                and so on for every round of recipe.ROUNDS (dagger3, final3, ...)
+    OUT/export/        the model to serve, from the last round's stage: MODEL.onnx, MODEL.text.onnx, MODEL.prompt.onnx
     OUT/recipe.json    the recipe as run; OUT/timings.tsv one line per stage (name, seconds)
 
 Each stage leaves OUT/.done_<stage> when it finishes and is skipped on a rerun, so a stopped run resumes at the
@@ -33,14 +33,14 @@ from uss_serve.model_config import get_config
 
 from .exporter import build_model, export_model
 from .mobilenet import LICENCE, mobilenet_v2_weights
-from .recipe import DaggerRound, Recipe
+from .recipe import ROUNDS, TRAINING_STAGES, DaggerRound, Recipe
 from .trainer import StageRun, train_stage
 
-STAGES = ("data", "vision", "base", "dagger", "final", "dagger2", "final2", "export")
-# Each DAgger round's driver and the stage trained on its rollouts, and each stage's init.
-ROUND_DRIVER = {"dagger": "base", "dagger2": "final"}
-STAGE_ROUND = {"final": "dagger", "final2": "dagger2"}
-STAGE_INIT = {"final": "base", "final2": "final"}
+STAGES = ("data", "vision", "base", *(name for round_ in ROUNDS for name in round_), "export")
+# Each DAgger round's driver (the stage before it), the round each stage trains on, and each stage's init.
+ROUND_DRIVER = {rollouts: before for (rollouts, _), before in zip(ROUNDS, TRAINING_STAGES[:-1], strict=True)}
+STAGE_ROUND = {stage: rollouts for rollouts, stage in ROUNDS}
+STAGE_INIT = {stage: before for (_, stage), before in zip(ROUNDS, TRAINING_STAGES[:-1], strict=True)}
 
 
 @dataclass(frozen=True)
@@ -78,21 +78,18 @@ class Pipeline:
             raise ValueError(f"until: expected one of {', '.join(STAGES)}, got {until!r}")
         self.out.mkdir(parents=True, exist_ok=True)
         self._write_recipe()
-        steps: dict[str, Callable[[], None]] = {
-            "data": self.data,
-            "vision": self.vision,
-            "base": lambda: self.train("base"),
-            "dagger": lambda: self.dagger("dagger"),
-            "final": lambda: self.train("final"),
-            "dagger2": lambda: self.dagger("dagger2"),
-            "final2": lambda: self.train("final2"),
-            "export": self.export,
-        }
         for name in STAGES:
-            self._stage(name, steps[name])
+            self._stage(name, self._work(name))
             if name == until:
                 break
         return self.served_model
+
+    def _work(self, name: str) -> Callable[[], None]:
+        if name in ("data", "vision", "export"):
+            return getattr(self, name)
+        if name in TRAINING_STAGES:
+            return lambda: self.train(name)
+        return lambda: self.dagger(name)
 
     def _write_recipe(self) -> None:
         """OUT/recipe.json; a folder started with another recipe is refused (its stages would not match)."""
@@ -179,7 +176,7 @@ class Pipeline:
             _run_modules_two_at_a_time("uss_export.dagger", jobs)
 
     def export(self) -> None:
-        self._export(self.checkpoint("final2"), self.served_model)
+        self._export(self.checkpoint(TRAINING_STAGES[-1]), self.served_model)
 
     def _export(self, checkpoint: Path, out: Path) -> None:
         model, provenance = build_model("", str(checkpoint))

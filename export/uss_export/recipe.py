@@ -94,9 +94,9 @@ class DaggerRound:
 
 @dataclass(frozen=True)
 class Recipe:
-    """A model trained from nothing: data -> encoder weights -> base stage -> DAgger round -> final stage ->
-    second DAgger round (the final stage's model drives) -> final2 stage (from the final stage, on the teacher's
-    episodes and the second round's rollouts)."""
+    """A model trained from nothing: data -> encoder weights -> base stage -> DAgger rounds (ROUNDS): each round's
+    rollouts are driven by the model of the stage before it, and the round's stage starts from that model and
+    trains on the teacher's episodes and those rollouts."""
 
     name: str
     model: str  # model config name (uss_serve.model_config.CONFIGS)
@@ -109,6 +109,10 @@ class Recipe:
     final: Stage = field(default_factory=lambda: Stage(steps=500, lr=3e-4, warmup=20, seed=1, dagger_weight=0.5))
     dagger2: DaggerRound = field(default_factory=lambda: DaggerRound(stt=10, dt=20, at=10, seed=510000))
     final2: Stage = field(default_factory=lambda: Stage(steps=800, lr=3e-4, warmup=20, seed=2, dagger_weight=0.5))
+    dagger3: DaggerRound = field(default_factory=lambda: DaggerRound(stt=10, dt=20, at=10, seed=520000))
+    final3: Stage = field(default_factory=lambda: Stage(steps=800, lr=3e-4, warmup=20, seed=3, dagger_weight=0.5))
+    dagger4: DaggerRound = field(default_factory=lambda: DaggerRound(stt=10, dt=20, at=10, seed=530000))
+    final4: Stage = field(default_factory=lambda: Stage(steps=800, lr=3e-4, warmup=20, seed=4, dagger_weight=0.5))
     probe_windows: int = 24  # fixed windows of the input-dependence probe at every checkpoint (0 = off)
 
     def to_dict(self) -> dict[str, Any]:
@@ -137,11 +141,18 @@ _DEBUG = dataclasses.replace(
     final=Stage(steps=2, lr=3e-4, warmup=1, seed=1, batch_size=2, loss_steps=2, context_frames=2, dagger_weight=0.5),
     dagger2=DaggerRound(stt=0, dt=1, at=0, seed=510000),
     final2=Stage(steps=2, lr=3e-4, warmup=1, seed=2, batch_size=2, loss_steps=2, context_frames=2, dagger_weight=0.5),
+    dagger3=DaggerRound(stt=0, dt=1, at=0, seed=520000),
+    final3=Stage(steps=2, lr=3e-4, warmup=1, seed=3, batch_size=2, loss_steps=2, context_frames=2, dagger_weight=0.5),
+    dagger4=DaggerRound(stt=0, dt=1, at=0, seed=530000),
+    final4=Stage(steps=2, lr=3e-4, warmup=1, seed=4, batch_size=2, loss_steps=2, context_frames=2, dagger_weight=0.5),
     probe_windows=2,
 )
 
 RECIPES: dict[str, Recipe] = {r.name: r for r in (_TINY, _DEBUG)}
-TRAINING_STAGES = ("base", "final", "final2")  # the recipe's imitation stages, in order
+# The DAgger rounds in order, each (its rollouts' folder and recipe field, the stage trained on them). Round k is
+# driven by the model of the stage before it (base for the first), and its stage starts from that model.
+ROUNDS = (("dagger", "final"), ("dagger2", "final2"), ("dagger3", "final3"), ("dagger4", "final4"))
+TRAINING_STAGES = ("base", *(stage for _, stage in ROUNDS))  # the recipe's imitation stages, in order
 DEFAULT_RECIPE = "tiny"
 
 

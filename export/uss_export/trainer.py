@@ -272,8 +272,8 @@ class _Run:
 
 
 def train_stage(recipe: Recipe, name: str, run: StageRun) -> Path:
-    """Train stage `name` ("base", "final" or "final2") of `recipe` into run.out, resuming a checkpoint of the same
-    stage; returns the checkpoint path."""
+    """Train stage `name` (one of TRAINING_STAGES: "base", "final", "final2", ...) of `recipe` into run.out,
+    resuming a checkpoint of the same stage; returns the checkpoint path."""
     if name not in TRAINING_STAGES:
         raise ValueError(f"stage: expected one of {', '.join(TRAINING_STAGES)}, got {name!r}")
     torch.set_num_threads(run.threads)

@@ -49,17 +49,18 @@ def run(tmp_path_factory):
 def test_every_stage_runs_and_the_model_serves(run):
     out, result = run
     stages = [line.split("\t")[0] for line in (out / "timings.tsv").read_text().splitlines()]
-    assert stages == ["data", "vision", "base", "dagger", "final", "dagger2", "final2", "export"]
+    rounds = ["dagger", "final", "dagger2", "final2", "dagger3", "final3", "dagger4", "final4"]
+    assert stages == ["data", "vision", "base", *rounds, "export"]
     assert json.loads((out / "recipe.json").read_text())["name"] == "debug"
-    for round_ in ("dagger", "dagger2"):
+    for round_ in rounds[::2]:
         assert json.loads((out / round_ / "index_dt.json").read_text())["dagger"]["policy"].startswith("server")
     model = out / "export" / "uss-tiny.onnx"
     assert f"the model to serve is {model}" in result.stderr
     engine = Engine(model)  # the server's own loader: the contract holds and the weights are the trained ones
     provenance = engine.provenance
     assert provenance["trained"] is True and provenance["identity"]["recipe"] == "debug"
-    assert provenance["identity"]["stage"] == "final2" and provenance["init"] == "uss.pt"
-    assert provenance["init_meta"]["identity"]["stage"] == "final"  # final2 starts from the final stage
+    assert provenance["identity"]["stage"] == "final4" and provenance["init"] == "uss.pt"
+    assert provenance["init_meta"]["identity"]["stage"] == "final3"  # each round's stage starts from the one before
 
 
 def test_a_rerun_skips_the_stages_done_and_another_recipe_is_refused(run, uss_train_main):
