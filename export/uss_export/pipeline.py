@@ -7,7 +7,7 @@
     OUT/final/uss.pt   the first round's stage (from base), on the teacher's episodes and those rollouts
     OUT/dagger2/       the final model's rollouts (its export final/uss-tiny.onnx drives), labelled the same way
     OUT/final2/uss.pt  the second round's stage (from final), on the teacher's episodes and the round's rollouts
-    ...                and so on for every round of recipe.ROUNDS (dagger3, final3, ...)
+    ...                and so on for every round of recipe.ROUNDS
     OUT/export/        the model to serve, from the last round's stage: MODEL.onnx, MODEL.text.onnx, MODEL.prompt.onnx
     OUT/recipe.json    the recipe as run; OUT/timings.tsv one line per stage (name, seconds)
 

@@ -109,10 +109,6 @@ class Recipe:
     final: Stage = field(default_factory=lambda: Stage(steps=500, lr=3e-4, warmup=20, seed=1, dagger_weight=0.5))
     dagger2: DaggerRound = field(default_factory=lambda: DaggerRound(stt=10, dt=20, at=10, seed=510000))
     final2: Stage = field(default_factory=lambda: Stage(steps=800, lr=3e-4, warmup=20, seed=2, dagger_weight=0.5))
-    dagger3: DaggerRound = field(default_factory=lambda: DaggerRound(stt=10, dt=20, at=10, seed=520000))
-    final3: Stage = field(default_factory=lambda: Stage(steps=800, lr=3e-4, warmup=20, seed=3, dagger_weight=0.5))
-    dagger4: DaggerRound = field(default_factory=lambda: DaggerRound(stt=10, dt=20, at=10, seed=530000))
-    final4: Stage = field(default_factory=lambda: Stage(steps=800, lr=3e-4, warmup=20, seed=4, dagger_weight=0.5))
     probe_windows: int = 24  # fixed windows of the input-dependence probe at every checkpoint (0 = off)
 
     def to_dict(self) -> dict[str, Any]:
@@ -141,17 +137,15 @@ _DEBUG = dataclasses.replace(
     final=Stage(steps=2, lr=3e-4, warmup=1, seed=1, batch_size=2, loss_steps=2, context_frames=2, dagger_weight=0.5),
     dagger2=DaggerRound(stt=0, dt=1, at=0, seed=510000),
     final2=Stage(steps=2, lr=3e-4, warmup=1, seed=2, batch_size=2, loss_steps=2, context_frames=2, dagger_weight=0.5),
-    dagger3=DaggerRound(stt=0, dt=1, at=0, seed=520000),
-    final3=Stage(steps=2, lr=3e-4, warmup=1, seed=3, batch_size=2, loss_steps=2, context_frames=2, dagger_weight=0.5),
-    dagger4=DaggerRound(stt=0, dt=1, at=0, seed=530000),
-    final4=Stage(steps=2, lr=3e-4, warmup=1, seed=4, batch_size=2, loss_steps=2, context_frames=2, dagger_weight=0.5),
     probe_windows=2,
 )
 
 RECIPES: dict[str, Recipe] = {r.name: r for r in (_TINY, _DEBUG)}
 # The DAgger rounds in order, each (its rollouts' folder and recipe field, the stage trained on them). Round k is
 # driven by the model of the stage before it (base for the first), and its stage starts from that model.
-ROUNDS = (("dagger", "final"), ("dagger2", "final2"), ("dagger3", "final3"), ("dagger4", "final4"))
+# Two: a third and a fourth raised SR where the target has a twin and collisions among distractors with it
+# (docs/experiments.md, "Do DAgger rounds help, and how many?"). A round is a DaggerRound and a Stage field here.
+ROUNDS = (("dagger", "final"), ("dagger2", "final2"))
 TRAINING_STAGES = ("base", *(stage for _, stage in ROUNDS))  # the recipe's imitation stages, in order
 DEFAULT_RECIPE = "tiny"
 

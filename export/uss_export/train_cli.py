@@ -7,8 +7,8 @@
 Stages, in order (each skipped when a rerun finds it done; a training stage resumes from its checkpoint):
 data (the teacher's episodes), vision (the image encoder's released weights), base (imitation), then DAgger
 rounds: dagger (the base model's rollouts through a real uss-serve, labelled by the teacher), final (from base, on
-the teacher's episodes and those rollouts), dagger2 (the final model's rollouts), final2 (from final), and so on to
-dagger4 and final4; export (the last stage's model, OUT/export/uss-<config>.onnx).
+the teacher's episodes and those rollouts), dagger2 (the final model's rollouts), final2 (from final, on the
+teacher's episodes and those); export (the last stage's model, OUT/export/uss-<config>.onnx).
 """
 
 from __future__ import annotations

@@ -49,7 +49,7 @@ def run(tmp_path_factory):
 def test_every_stage_runs_and_the_model_serves(run):
     out, result = run
     stages = [line.split("\t")[0] for line in (out / "timings.tsv").read_text().splitlines()]
-    rounds = ["dagger", "final", "dagger2", "final2", "dagger3", "final3", "dagger4", "final4"]
+    rounds = ["dagger", "final", "dagger2", "final2"]
     assert stages == ["data", "vision", "base", *rounds, "export"]
     assert json.loads((out / "recipe.json").read_text())["name"] == "debug"
     for round_ in rounds[::2]:
@@ -59,8 +59,8 @@ def test_every_stage_runs_and_the_model_serves(run):
     engine = Engine(model)  # the server's own loader: the contract holds and the weights are the trained ones
     provenance = engine.provenance
     assert provenance["trained"] is True and provenance["identity"]["recipe"] == "debug"
-    assert provenance["identity"]["stage"] == "final4" and provenance["init"] == "uss.pt"
-    assert provenance["init_meta"]["identity"]["stage"] == "final3"  # each round's stage starts from the one before
+    assert provenance["identity"]["stage"] == "final2" and provenance["init"] == "uss.pt"
+    assert provenance["init_meta"]["identity"]["stage"] == "final"  # each round's stage starts from the one before
 
 
 def test_a_rerun_skips_the_stages_done_and_another_recipe_is_refused(run, uss_train_main):

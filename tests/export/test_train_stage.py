@@ -144,7 +144,7 @@ def test_a_resume_with_another_recipe_is_refused(straight, sim_data):
     longer = dataclasses.replace(RECIPE, base=dataclasses.replace(RECIPE.base, steps=5))
     with pytest.raises(ValueError, match="written by another stage or recipe"):
         train_stage(longer, "base", stage_run(sim_data, straight))
-    with pytest.raises(ValueError, match="stage: expected one of base, final, final2, final3, final4"):
+    with pytest.raises(ValueError, match="stage: expected one of base, final, final2"):
         train_stage(RECIPE, "middle", stage_run(sim_data, straight))
 
 
