@@ -29,6 +29,9 @@ from uss_serve.track_state import TrackState
 
 log = logging.getLogger("uss_serve")
 REMEMBERED_EXPIRED = 4096  # ids of expired sessions kept for the session_expired answer (oldest forgotten first)
+# A draining server waits for the HTTP sessions called within this many seconds: a robot steps every 0.1 s, and a
+# session its client left open unused (gone, or done with it) need not hold the drain to its timeout.
+HTTP_IN_USE_S = 1.0
 
 
 class SessionManager:
@@ -87,8 +90,10 @@ class SessionManager:
 
     @property
     def any_over_http(self) -> bool:
-        """Whether a session opened over HTTP is still open (a drain waits for its client to move and close it)."""
-        return any(session.over_http for session in self._sessions.values())
+        """Whether a session opened over HTTP is still in use: open, with a call in the last HTTP_IN_USE_S seconds
+        (a drain waits for its client to move and close it; one whose client has gone does not hold the drain)."""
+        since = time.monotonic() - HTTP_IN_USE_S
+        return any(s.over_http and s.last_active > since for s in self._sessions.values())
 
     async def open(
         self,

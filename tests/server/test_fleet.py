@@ -195,9 +195,14 @@ def test_a_draining_replica_still_serves_its_http_sessions_and_tells_them_to_mov
         c.start(o.prompt, o.frames, o.timestamp)
     (on_r2,) = [c for c in clients if c.session_id.startswith("r2-")]
     servers["r2"].proc.terminate()  # SIGTERM: drain
-    time.sleep(1.5)  # the balancer's health check now finds r2 not ready (every 500 ms, down after 2 failures)
+    t = 1.0
+    end = time.monotonic() + 1.5  # the balancer's health check then finds r2 not ready (every 500 ms, 2 failures)
+    while time.monotonic() < end:  # a robot stepping at 5 Hz, told to move and not moving
+        on_r2.step(_frames(views), t)
+        t += 0.2
+        time.sleep(0.2)
     # The session's calls still reach r2, whose step replies say where it stands: draining, move elsewhere.
-    reply = on_r2.step(_frames(views), 1.0)
+    reply = on_r2.step(_frames(views), t)
     assert reply[P.F_TYPE] == P.RESULT and reply[P.R_MOVE]["reason"] == "draining", reply
     assert 0 < reply[P.R_MOVE]["deadline_s"] < 10
     assert servers["r2"].proc.poll() is None  # it waits for its HTTP session, as for a connected client
