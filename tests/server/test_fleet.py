@@ -90,10 +90,10 @@ def _kill_r1_under_robots(fleet, views, tmp_path, seconds: float, count: int = 6
     return robots, killed_at
 
 
-def killed_replica_run(fleet, views, tmp_path, seconds: float = 10.0):
-    """Replica r1 killed under six robots. Returns (when it was killed, the robots' runs)."""
-    robots, killed_at = _kill_r1_under_robots(fleet, views, tmp_path, seconds)
-    assert robots.join(seconds + 60) == [0] * 6  # every robot ran to its end: none was lost
+def killed_replica_run(fleet, views, tmp_path, seconds: float = 10.0, count: int = 6):
+    """Replica r1 killed under `count` robots. Returns (when it was killed, the robots' runs)."""
+    robots, killed_at = _kill_r1_under_robots(fleet, views, tmp_path, seconds, count)
+    assert robots.join(seconds + 60) == [0] * count  # every robot ran to its end: none was lost
     return killed_at, robots.runs()
 
 

@@ -15,9 +15,12 @@ from uss_client.connection import SessionClient
 
 @pytest.mark.bench
 @needs_haproxy
-def test_failover_times(fleet, tmp_path):
+@pytest.mark.parametrize("robots", [4, 6])
+def test_failover_times(fleet, tmp_path, robots):
+    """Replica r1 killed under `robots` robots (all on r2 afterwards: on a 2-core host 4 are within its capacity,
+    6 are not): how soon its robots stopped and tracked again, and the other replica's robots' deadline stops."""
     views = model_config(model_file()).views
-    killed_at, runs = killed_replica_run(fleet, views, tmp_path)
+    killed_at, runs = killed_replica_run(fleet, views, tmp_path, count=robots)
     recovered, stopped, deadline_stops = [], [], 0
     for run in runs:
         if run.replica_at(killed_at) == "r1":
@@ -28,6 +31,7 @@ def test_failover_times(fleet, tmp_path):
     print(
         json.dumps(
             {
+                "robots": robots,
                 "killed_replica_robots": len(recovered),
                 "tracking_again_s": sorted(recovered),
                 "stopped_after_s": sorted(stopped),
