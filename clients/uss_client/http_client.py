@@ -175,7 +175,14 @@ class HttpSessionClient:
         self.moves += 1
 
     def close(self) -> None:
+        """Close the session, and one that a move under way has opened elsewhere meanwhile."""
+        mover, self._mover = self._mover, None
+        if mover is not None:
+            mover.join(self.timeout)  # bounded by the move's deadline
+        moved, self._moved = self._moved, None
         try:
+            if moved is not None:
+                moved.close()
             if self.session_id is not None:
                 self.request("DELETE", f"{P.HTTP_SESSIONS}/{self.session_id}")
         finally:
