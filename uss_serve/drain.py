@@ -7,9 +7,9 @@
    the balancer) while this server still steps its frames, then closes the one here.
 3. Steps go on until every connection has gone, every session opened over HTTP and still in use (a call in
    the last second) is closed and no session has an operation in flight, or until `--drain-timeout` seconds
-   have passed; then uvicorn shuts down as on any
-   exit (a version-1 WebSocket client, which was told nothing, then reconnects and re-creates its session as
-   after any lost server; an HTTP client that ignores the notice finds the server gone).
+   have passed; then uvicorn shuts down as on any exit (a version-1 WebSocket client, which was told nothing,
+   then reconnects and re-creates its session as after any lost server; an HTTP client that ignores the
+   notice finds the server gone).
 
 A second SIGTERM, or SIGINT, exits at once, as uvicorn does.
 """

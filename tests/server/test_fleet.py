@@ -2,8 +2,9 @@
 configuration of `uss_serve.haproxy_config`. New sessions spread over the replicas; every later call on a
 session, HTTP or a WebSocket resume, reaches the replica that holds it; a replica killed with SIGKILL loses
 no robot: its clients re-create their sessions, through the balancer, on the live one; replaced, and the
-other replica drained with SIGTERM, every robot moves to the replacement without losing its link. The
-launcher `uss-fleet` starts and stops such a fleet."""
+other replica drained with SIGTERM, every robot moves to the replacement without losing its link, one on the
+HTTP routes too (a draining replica's step replies carry the move notice, and the balancer still sends it its
+sessions' calls). The launcher `uss-fleet` starts and stops such a fleet."""
 
 import asyncio
 import contextlib
