@@ -34,7 +34,7 @@ POLL_S = 0.05  # how often the drain looks whether the clients have gone
 async def drain(ops: ProtocolOperations, timeout: float) -> None:
     """Steps 1-3 above; returns when the server may exit."""
     end = time.monotonic() + timeout
-    ops.drain_ends, ops.draining = end, True
+    ops.drain_ends = end
     ops.metrics.ready.set(0)
     told = 0
     for connection in list(ops.connections):

@@ -43,9 +43,14 @@ class ProtocolOperations:
         self.sessions = sessions
         self.tokenizer = ClipTokenizer(context_length=engine.config.text.context_length)
         self.ready = False
-        self.draining = False  # set by a SIGTERM (uss_serve.drain): no new sessions, sessions open go on
-        self.drain_ends: float | None = None  # time.monotonic() by which a draining server exits
+        # Set by a SIGTERM (uss_serve.drain): the time.monotonic() by which this server exits. While it is set the
+        # server drains: no new sessions, the sessions open go on.
+        self.drain_ends: float | None = None
         self.connections: set = set()  # the open WebSocket connections, told to move when draining
+
+    @property
+    def draining(self) -> bool:
+        return self.drain_ends is not None
 
     def require_ready(self) -> None:
         if not self.ready:
@@ -59,7 +64,7 @@ class ProtocolOperations:
 
     def move_notice(self) -> dict[str, Any] | None:
         """While draining, the `move` notice: sent to each WebSocket client once, carried by every HTTP step reply."""
-        if not self.draining or self.drain_ends is None:
+        if self.drain_ends is None:
             return None
         left = max(0.0, self.drain_ends - time.monotonic())
         return {P.F_TYPE: P.MOVE, "reason": "draining", "deadline_s": round(left, 3)}

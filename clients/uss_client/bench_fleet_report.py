@@ -11,7 +11,7 @@ import numpy as np
 from uss_client import bench_report
 from uss_client.bench_capacity import AT_LIMIT, BRACKETED, OUT_OF_TIME
 from uss_client.bench_fleet import FleetRun, RobotStats
-from uss_client.bench_report import fmt, percentiles
+from uss_client.bench_report import fmt, frames_text, percentiles
 
 # A robot is held when it gets at least this share of its frames answered: the rest may be replaced while a
 # reply is late, but not so many that the robot steers on a visibly lower rate.
@@ -133,8 +133,8 @@ def markdown(report: dict[str, Any]) -> str:
     lines = [
         *bench_report.header_lines(report, "uss-bench fleet"),
         f"- load: robots open-loop at {s['rate_hz']:g} Hz each over WebSocket, latest frame wins, phases staggered; "
-        f"{s['prompt']} prompt; {s['seconds']:g} s measured after {s['warmup']:g} s warm-up; frames {s['size']} as "
-        f"{'JPEG q' + str(s['jpeg_quality']) if s['jpeg'] else 'raw uint8 RGB'}",
+        f"{s['prompt']} prompt; {s['seconds']:g} s measured after {s['warmup']:g} s warm-up; frames "
+        f"{frames_text(s)}",
         f"- held: no errors, no deadline misses (a reply over {s['deadline_s']:g} s after its frame's capture, or "
         f"none), round trip p99 <= {s['max_p99_ms']:g} ms, every robot >= {HOLD_RATE_FRACTION:.0%} of the rate",
         "",

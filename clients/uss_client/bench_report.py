@@ -172,13 +172,18 @@ def header_lines(report: dict[str, Any], title: str) -> list[str]:
     ]
 
 
+def frames_text(settings: dict[str, Any]) -> str:
+    """How a report's frames went out: "640x480 as JPEG q90" or "... as raw uint8 RGB"."""
+    sent = f"JPEG q{settings['jpeg_quality']}" if settings["jpeg"] else "raw uint8 RGB"
+    return f"{settings['size']} as {sent}"
+
+
 def markdown(report: dict[str, Any]) -> str:
     s = report["settings"]
     lines = [
         *header_lines(report, "uss-bench"),
         f"- load: {s['streams']} stream(s), {s['rounds']} x at least {s['seconds']:g} s and {s['min_steps']} replies "
-        f"per stream measured, each after {s['warmup']:g} s warm-up, frames {s['size']} as "
-        f"{'JPEG q' + str(s['jpeg_quality']) if s['jpeg'] else 'raw uint8 RGB'}",
+        f"per stream measured, each after {s['warmup']:g} s warm-up, frames {frames_text(s)}",
         "",
         "| prompt | transport | FPS (all streams) | FPS per stream | p50 ms | p90 ms | p99 ms | server total ms "
         "| inference | decode | preprocess | queue | dropped | vs baseline |",

@@ -11,7 +11,7 @@ as ProtocolError with the server's code.
 A draining server (docs/FLEET.md) adds a `move` notice to its step replies. The client then opens a new session
 from the frames and prompt it started with, on a thread and a connection of its own (through the balancer, to
 a replica that is not draining), while its steps go on here; the first step after that session is open goes to
-it, and the old session is closed.
+it, and the old session is closed. Which refusals are retried, and how often, is `uss_client.connection`'s rule.
 """
 
 from __future__ import annotations
@@ -20,13 +20,13 @@ import http.client
 import threading
 import time
 import urllib.parse
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from uss_client import codec
 from uss_client import protocol as P
+from uss_client.connection import RETRY, Backoff, Opening
 from uss_client.protocol import ProtocolError
 
 
@@ -37,20 +37,6 @@ def http_base(url: str) -> tuple[str, str, int]:
     if scheme not in ("http", "https") or not parsed.hostname:
         raise ValueError(f"--server must be a URL like http://HOST:8000, got {url!r}")
     return scheme, parsed.hostname, parsed.port or (443 if scheme == "https" else 80)
-
-
-MOVE_RETRY_S = 0.1  # between starts refused while the balancer still sends new sessions to the draining replica
-
-
-@dataclass(frozen=True)
-class _Opening:
-    """What the session was started with: a moved session is opened from it again."""
-
-    prompt: dict[str, Any]
-    frames: list
-    timestamp: float
-    intrinsics: np.ndarray | None
-    poses: np.ndarray | None
 
 
 class HttpSessionClient:
@@ -67,7 +53,7 @@ class HttpSessionClient:
         self.moves = 0  # sessions moved to another server because the one they were on was draining
         self.move_error: ProtocolError | OSError | None = None  # why the last move failed, if it did
         self._conn: http.client.HTTPConnection | None = None
-        self._opening: _Opening | None = None
+        self._opening: Opening | None = None  # what the session was started with: a move opens it again
         self._mover: threading.Thread | None = None
         self._moved: HttpSessionClient | None = None  # the session opened elsewhere, once the mover has it
 
@@ -124,7 +110,7 @@ class HttpSessionClient:
         self.session_id, self.secret = reply[P.F_SESSION_ID], reply[P.F_SECRET]
         self.epoch = reply.get(P.F_EPOCH, 0)
         self.seq = reply.get("result", {}).get(P.F_SEQ, 0)
-        self._opening = _Opening(prompt, list(frames), timestamp, intrinsics, poses)
+        self._opening = Opening(prompt, list(frames), timestamp, intrinsics, poses)
         return reply
 
     def step(self, frames: list[np.ndarray | bytes], timestamp: float | None = None) -> dict[str, Any]:
@@ -145,23 +131,25 @@ class HttpSessionClient:
         return reply
 
     def _open_elsewhere(self, deadline: float) -> None:
-        """On the mover thread: the same opening through a new connection, retried while the balancer still
-        routes new sessions to a replica that refuses them (`not_ready`, `too_many_sessions`)."""
+        """On the mover thread: the same opening through a new connection, retried with the WebSocket client's
+        backoff and rule (`connection.RETRY`: a balancer may still send a new session to the draining replica
+        for a moment) until `deadline`."""
         other = HttpSessionClient(self.url, self.token, self.timeout, self.follow_moves)
         o = self._opening
-        while True:
+        for delay in Backoff().delays():
             try:
                 other.start(o.prompt, o.frames, o.timestamp, o.intrinsics, o.poses)
-                self._moved = other
+                self.move_error, self._moved = None, other
                 return
             except ProtocolError as err:
-                if err.code not in ("not_ready", "too_many_sessions") or time.monotonic() + MOVE_RETRY_S > deadline:
-                    self.move_error = err
+                self.move_error = err
+                if err.code not in RETRY:
                     return
             except OSError as err:
                 self.move_error = err
+            if time.monotonic() + delay > deadline:
                 return
-            time.sleep(MOVE_RETRY_S)
+            time.sleep(delay)
 
     def _finish_move(self) -> None:
         """Go on with the session opened elsewhere and close the old one (its server is leaving anyway)."""

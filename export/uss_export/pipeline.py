@@ -37,10 +37,10 @@ from .recipe import ROUNDS, TRAINING_STAGES, DaggerRound, Recipe
 from .trainer import StageRun, train_stage
 
 STAGES = ("data", "vision", "base", *(name for round_ in ROUNDS for name in round_), "export")
-# Each DAgger round's driver (the stage before it), the round each stage trains on, and each stage's init.
+# Each DAgger round's driver (the stage before it), and the round each later stage trains on (and starts from
+# that round's driver).
 ROUND_DRIVER = {rollouts: before for (rollouts, _), before in zip(ROUNDS, TRAINING_STAGES[:-1], strict=True)}
 STAGE_ROUND = {stage: rollouts for rollouts, stage in ROUNDS}
-STAGE_INIT = {stage: before for (_, stage), before in zip(ROUNDS, TRAINING_STAGES[:-1], strict=True)}
 
 
 @dataclass(frozen=True)
@@ -142,12 +142,12 @@ class Pipeline:
 
     def train(self, stage: str) -> None:
         encoder = self.out / "vision" / "encoder.pt"
-        data = (self.out / "data",) if stage == "base" else (self.out / "data", self.out / STAGE_ROUND[stage])
+        rollouts = STAGE_ROUND.get(stage)  # None for base
         run = StageRun(
             out=self.checkpoint(stage),
-            data=data,
+            data=(self.out / "data",) if rollouts is None else (self.out / "data", self.out / rollouts),
             cache=self.cache,
-            init=self.checkpoint(STAGE_INIT[stage]) if stage in STAGE_INIT else None,
+            init=None if rollouts is None else self.checkpoint(ROUND_DRIVER[rollouts]),
             vision_checkpoint=encoder if stage == "base" and encoder.is_file() else None,
             device=self.machine.device,
             threads=self.machine.threads,
