@@ -96,6 +96,9 @@ async def drive(
             rtt_ms=rtt_ms,
         )
 
+    # What the record last opened from: a re-created session, or a target named on the console (whose notice
+    # may come at any moment, between steps too), replays as a session opened afresh.
+    recorded_recreated, recorded_opening = client.recreated, client.opening
     period = 1.0 / limits.rate
     began = time.monotonic()
     next_at = began
@@ -114,7 +117,6 @@ async def drive(
         except EndOfStream as end:
             runlog.event("end", str(end))
             break
-        recreated, opening = client.recreated, client.opening
         outcome = await client.step(wire, shot.timestamp)
         steps += 1
         told = None
@@ -131,9 +133,9 @@ async def drive(
                     f"{errors} steps in a row failed, the last with {outcome.note}",
                 )
         if recorder is not None:
-            # A re-created session, or a target named on the console, replays as a session opened afresh.
-            if client.recreated != recreated or client.opening is not opening:
-                opening = client.opening
+            if client.recreated != recorded_recreated or client.opening is not recorded_opening:
+                recorded_recreated, recorded_opening = client.recreated, client.opening
+                opening = recorded_opening
                 recorder.write(
                     "start",
                     prompt=opening.prompt,
