@@ -111,8 +111,10 @@ def test_a_killed_replica_loses_no_robot(fleet, views, tmp_path):
         assert any(reason.startswith("link down") for reason in stops), stops
         (recreated,) = run.events("recreated")
         assert "stored first frame and prompt" in recreated["message"]  # the same target
-        after = [r for r in run.results() if r["t"] > killed_at]
-        assert after and all(r["session"].startswith("r2-") for r in after)  # tracking again, on the live replica
+        # Tracking again on the live replica, and never back: a reply r1 sent just before it died may still
+        # arrive after the kill, before the first of r2's.
+        after = [r["session"].split("-")[0] for r in run.results() if r["t"] > killed_at]
+        assert "r2" in after and "r1" not in after[after.index("r2") :], after
         assert run.summary()["recreated"] == 1
     for run in on_live:  # the other replica's robots never noticed
         assert run.summary()["recreated"] == 0 and run.summary()["reconnects"] == 0

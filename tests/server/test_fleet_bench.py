@@ -24,7 +24,9 @@ def test_failover_times(fleet, tmp_path, robots):
     recovered, stopped, deadline_stops = [], [], 0
     for run in runs:
         if run.replica_at(killed_at) == "r1":
-            recovered.append(next(r["t"] for r in run.results() if r["t"] > killed_at) - killed_at)
+            recovered.append(
+                next(r["t"] for r in run.results() if r["t"] > killed_at and r["session"].startswith("r2-")) - killed_at
+            )
             stopped.append(next(e["at"] for e in run.events("watchdog") if e["t"] > killed_at) - killed_at)
         else:
             deadline_stops += sum(e["reason"] == "deadline" for e in run.events("watchdog") if e["t"] > killed_at)
