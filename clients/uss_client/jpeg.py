@@ -33,6 +33,8 @@ class JpegEncoder:
     """Encodes uint8 RGB frames to JPEG bytes with the best available library.
 
     quality: 1..100 (libjpeg's scale); 85 keeps the model's 128-512 px input visually unchanged.
+    Chroma is kept at full resolution (4:4:4) by either library (Pillow would subsample it 4:2:0 by default), so
+    the model sees the same colours whichever is installed, and the closest to the raw frames it is evaluated on.
     backend: "auto" (simplejpeg, then Pillow), "simplejpeg" or "pillow".
     """
 
@@ -69,7 +71,7 @@ class JpegEncoder:
         from PIL import Image
 
         buf = io.BytesIO()
-        Image.fromarray(frame, mode="RGB").save(buf, format="JPEG", quality=self.quality)
+        Image.fromarray(frame, mode="RGB").save(buf, format="JPEG", quality=self.quality, subsampling=0)  # 4:4:4
         return buf.getvalue()
 
 

@@ -5,7 +5,7 @@ import io
 import cv2
 import numpy as np
 import pytest
-from PIL import Image
+from PIL import Image, JpegImagePlugin
 from uss_client.jpeg import FrameEncoder, JpegEncoder
 from uss_client.sources import EndOfStream, ImageFolderSource, VideoSource
 
@@ -56,11 +56,15 @@ def test_image_folder_source_pairs_views_by_file_order(tmp_path):
 
 def test_jpeg_encoder_backends_agree_and_raw_frames_pass_as_they_are():
     frame = _smooth(3)
+    decoded = {}
     for backend in ("simplejpeg", "pillow"):
         data = JpegEncoder(90, backend).encode(frame)
         assert data[:2] == b"\xff\xd8"
-        decoded = np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
-        assert np.abs(decoded.astype(int) - frame).mean() < 4
+        image = Image.open(io.BytesIO(data))
+        assert JpegImagePlugin.get_sampling(image) == 0, backend  # 4:4:4 from both: the same colours
+        decoded[backend] = np.asarray(image.convert("RGB")).astype(int)
+        assert np.abs(decoded[backend] - frame).mean() < 4
+    assert np.abs(decoded["simplejpeg"] - decoded["pillow"]).mean() < 1
     raw = FrameEncoder(None).encode([frame[:, ::-1]])  # a strided view goes out C-contiguous
     assert raw[0].flags.c_contiguous
     np.testing.assert_array_equal(raw[0], frame[:, ::-1])
