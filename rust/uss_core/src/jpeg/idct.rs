@@ -146,9 +146,14 @@ fn set_bits(mut mask: u8) -> impl Iterator<Item = usize> {
     })
 }
 
-#[inline]
+#[inline(always)]
+#[allow(clippy::manual_clamp)] // `clamp` keeps a NaN, which the unchecked cast below must never see
 fn to_level(sample: f32) -> u8 {
-    (sample + 128.5).clamp(0.0, 255.0) as u8
+    // `max` and `min` return the other operand for a NaN, so the value is a number in 0..=255 and the cast
+    // needs none of `as`'s saturation checks (the hottest line of a scaled decode with them).
+    let level = (sample + 128.5).max(0.0).min(255.0);
+    // SAFETY: `level` is finite and within u8's range (above).
+    unsafe { level.to_int_unchecked::<u8>() }
 }
 
 #[cfg(test)]
@@ -175,6 +180,24 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn levels_round_half_up_and_saturate() {
+        let cases = [
+            (-0.6, 127),
+            (-0.5, 128),
+            (0.49, 128),
+            (126.5, 255),
+            (-128.6, 0),
+            (1e30, 255),
+        ];
+        for (sample, level) in cases {
+            assert_eq!(to_level(sample), level, "{sample}");
+        }
+        assert_eq!(to_level(f32::NAN), 0);
+        assert_eq!(to_level(f32::NEG_INFINITY), 0);
+        assert_eq!(to_level(f32::INFINITY), 255);
     }
 
     #[test]
