@@ -150,12 +150,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class Progress:
-    """A time-based progress bar over the planned seconds (tqdm when installed, else one line per phase)."""
+    """A time-based progress bar over the planned seconds on a terminal (tqdm when installed); one line per
+    phase otherwise, so that a log file gets lines, not a bar redrawn four times a second."""
 
     def __init__(self, total_s: float, quiet: bool) -> None:
         self.quiet = quiet
         self.bar = None
-        if not quiet:
+        if not quiet and sys.stderr.isatty():
             try:
                 from tqdm import tqdm
 

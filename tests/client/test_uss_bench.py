@@ -8,7 +8,7 @@ import json
 import pytest
 from server_harness import model_file
 from uss_client import protocol as P
-from uss_client.bench import main
+from uss_client.bench import Progress, main
 from uss_client.bench_baseline import BaselineUnavailable, InProcessBaseline
 
 
@@ -111,3 +111,11 @@ def test_without_the_server_package_the_baseline_is_reported_not_run(server, tmp
     assert report["runs"][0]["steps"] > 0 and report["ratios"] == {}
     assert not report["baseline"]["available"]
     assert "the server package uss_serve is not installed in this environment" in report["baseline"]["reason"]
+
+
+def test_progress_into_a_log_is_one_line_per_phase(capsys):
+    progress = Progress(0.02, quiet=False)  # stderr is pytest's capture here, not a terminal: no bar redrawn
+    with progress.phase("ws box", 0.01):
+        pass
+    progress.close()
+    assert capsys.readouterr().err == "uss-bench: ws box (0.01 s)\n"
