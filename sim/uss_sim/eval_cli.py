@@ -139,6 +139,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", choices=POLICIES, default=None, help="default: server when --server is given")
     p.add_argument("--token", default=None, help="bearer token of the server, if it needs one")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for a server reply")
+    p.add_argument(
+        "--jpeg",
+        type=int,
+        metavar="QUALITY",
+        default=None,
+        help="send the views to the server as JPEG of this quality (1-100), as uss-robot does; with --image-size "
+        "512 the server decodes and shrinks camera-sized frames as on a robot (default: raw frames at the model's "
+        "input size)",
+    )
     add_episode_arguments(p, "eval_<policy>_<split>_<prompt>", f"the server's model input, else {DEFAULT_IMAGE_SIZE}")
     return p
 
@@ -154,11 +163,17 @@ def main(argv: list[str] | None = None) -> int:
     check_episode_arguments(parser, args)
     if policy_name == "csrt" and args.prompt == "text":
         parser.error("--policy csrt needs a spatial prompt (box, point or mask): CSRT starts from a box")
+    if args.jpeg is not None and not 1 <= args.jpeg <= 100:
+        parser.error(f"--jpeg QUALITY must be in 1..100, got {args.jpeg}")
     note_split_prompt("uss-eval", args)
     try:
         if policy_name == "server":
-            policy = make_policy(policy_name, url=args.server, timeout=args.timeout, token=args.token)
+            policy = make_policy(
+                policy_name, url=args.server, timeout=args.timeout, token=args.token, jpeg_quality=args.jpeg
+            )
         else:
+            if args.jpeg is not None:
+                parser.error("--jpeg is how frames go to a server: it needs --server")
             policy = make_policy(policy_name)
     except ValueError as exc:
         parser.error(str(exc))

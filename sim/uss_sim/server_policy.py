@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 from uss_client import protocol as P
 from uss_client.blocking import BlockingSession, server_metadata
+from uss_client.jpeg import FrameEncoder, JpegEncoder
 
 from .policies import Action
 from .sim_robot import CONTROL_DT, SimRobot
@@ -20,10 +21,14 @@ from .wire_prompt import protocol_prompt
 class ServerPolicy:
     name = "server"
 
-    def __init__(self, url: str, timeout: float = 60.0, token: str | None = None):
+    def __init__(self, url: str, timeout: float = 60.0, token: str | None = None, jpeg_quality: int | None = None):
         if not url.startswith(("ws://", "wss://")):
             raise ValueError(f"server url must start with ws:// or wss://, got {url!r}")
         self.url, self.timeout, self.token = url, timeout, token  # timeout: seconds to wait for any reply
+        # The views as the robot client sends them (JPEG of this quality), or raw uint8 arrays.
+        self.encoder = FrameEncoder(None if jpeg_quality is None else JpegEncoder(jpeg_quality))
+        if jpeg_quality is not None:  # the report says how the frames went
+            self.name = f"server (JPEG q{jpeg_quality})"
         self.session: BlockingSession | None = None
         self._pending: dict | None = None  # the start reply's result, the first action
         self.server_ms: list[float] = []  # server-side total per step, from its timing field
@@ -56,7 +61,8 @@ class ServerPolicy:
                 f"the server's model does not take {prompt!r} prompts (it takes {metadata['prompt_types']})"
             )
         message = protocol_prompt(robot.prompts, prompt)
-        reply = self.session.start(message, list(robot.frames()), self._timestamp(robot), robot.intrinsics, robot.poses)
+        frames = self.encoder.encode(list(robot.frames()))
+        reply = self.session.start(message, frames, self._timestamp(robot), robot.intrinsics, robot.poses)
         self._pending = reply["result"]
 
     @staticmethod
@@ -69,7 +75,7 @@ class ServerPolicy:
         if self._pending is not None:
             result, self._pending = self._pending, None
         else:
-            result = self.session.step(list(robot.frames()), self._timestamp(robot))
+            result = self.session.step(self.encoder.encode(list(robot.frames())), self._timestamp(robot))
         timing = result.get(P.R_TIMING) or {}
         if "total_ms" in timing:
             self.server_ms.append(float(timing["total_ms"]))

@@ -3,7 +3,9 @@ process on a free loopback port over the real protocol; and the degraded-teacher
 (`uss-sim-diagnose degraded-teacher`), which runs through the same evaluation loop."""
 
 import json
+import re
 
+import httpx
 import pytest
 from uss_sim.diagnostics.cli import main as diagnose
 from uss_sim.eval_cli import main
@@ -106,6 +108,12 @@ def test_bad_arguments_are_refused(capsys):
     with pytest.raises(SystemExit):
         main(["--policy", "still", "--video", "out.avi"])
     capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(["--policy", "still", "--jpeg", "85"])
+    assert "--jpeg is how frames go to a server: it needs --server" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--server", "ws://127.0.0.1:9", "--jpeg", "0"])
+    assert "--jpeg QUALITY must be in 1..100, got 0" in capsys.readouterr().err
     # The degraded teacher is a diagnostic of its own: uss-eval's teacher is the plain privileged one.
     moved = (("--teacher-sees", "front"), ("--teacher-unseen", "search"), ("--teacher-aim-scale", "0.5"))
     for flag, value in (*moved, ("--teacher-aim-noise", "0.2")):
@@ -189,3 +197,19 @@ def test_closed_loop_through_a_real_server(server, tmp_path, capsys):
     report = json.loads((tmp_path / "srv.json").read_text())
     assert report["policy"] == "server" and report["episodes"][0]["steps"] >= 1
     assert (tmp_path / "srv.mp4").stat().st_size > 1000
+
+
+def _decode_seconds(server) -> float:
+    """The server's summed JPEG decode time (its Prometheus metrics); raw frames add nothing to it."""
+    metrics = httpx.get(f"{server.http}/metrics").text
+    return float(re.search(r'uss_step_phase_seconds_sum\{phase="decode"\} (\S+)', metrics).group(1))
+
+
+def test_frames_go_as_jpeg_of_camera_size_as_a_robot_sends_them(server, tmp_path, capsys):
+    before = _decode_seconds(server)
+    flags = "--split stt --prompt box --episodes 1 --max-steps 4 --image-size 256 --jpeg 85 --no-progress"
+    rc = main(["--server", server.ws, *flags.split(), "--table", str(tmp_path / "jpeg")])
+    assert rc == 0, capsys.readouterr().err
+    report = json.loads((tmp_path / "jpeg.json").read_text())
+    assert report["policy"] == "server (JPEG q85)" and report["episodes"][0]["steps"] >= 1
+    assert _decode_seconds(server) > before  # the server decoded them
