@@ -49,15 +49,17 @@ def forms(model: Path, scratch: Path) -> dict[str, tuple[ort.InferenceSession, i
     basic, quantised = scratch / "basic.onnx", scratch / "int8.onnx"
     session(model, options(ort.GraphOptimizationLevel.ORT_ENABLE_BASIC, basic))
     quantize_dynamic(str(basic), str(quantised), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"])
-    fixed = options(saved=scratch / "batch1.opt.onnx")
+    optimised = {
+        name: scratch / f"{name.replace(' ', '_')}.opt.onnx" for name in ("exported", "batch 1", "int8 MatMul")
+    }
+    fixed = options(saved=optimised["batch 1"])
     fixed.add_free_dimension_override_by_name("b", 1)
     built = {
-        "exported": session(model, options(saved=scratch / "exported.opt.onnx")),
+        "exported": session(model, options(saved=optimised["exported"])),
         "batch 1": session(model, fixed),
-        "int8 MatMul": session(quantised, options(saved=scratch / "int8.opt.onnx")),
+        "int8 MatMul": session(quantised, options(saved=optimised["int8 MatMul"])),
     }
-    saved = {"exported": "exported", "batch 1": "batch1", "int8 MatMul": "int8"}
-    return {name: (s, len(onnx.load(scratch / f"{saved[name]}.opt.onnx").graph.node)) for name, s in built.items()}
+    return {name: (s, len(onnx.load(optimised[name]).graph.node)) for name, s in built.items()}
 
 
 def random_feeds(sess: ort.InferenceSession) -> dict[str, np.ndarray]:

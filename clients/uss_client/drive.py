@@ -84,17 +84,8 @@ async def drive(
     runlog.event("session", f"opened session {client.session_id} ({kind}, frames as {encoder.description})")
     runlog.step("result", 0, client.session_id, result, rtt_ms, told)
     if recorder is not None:
-        recorder.write(
-            "start",
-            prompt=prompt,
-            frames=wire,
-            timestamp=first.timestamp,
-            intrinsics=source.intrinsics,
-            poses=source.poses,
-            reply={k: v for k, v in reply.items() if k != P.F_SECRET},  # a record may be shared; the secret not
-            told=told,
-            rtt_ms=rtt_ms,
-        )
+        secretless = {k: v for k, v in reply.items() if k != P.F_SECRET}  # a record may be shared; the secret not
+        record_start(recorder, opening, secretless, told, rtt_ms)
 
     # What the record last opened from: a re-created session, or a target named on the console (whose notice
     # may come at any moment, between steps too), replays as a session opened afresh.
@@ -135,18 +126,7 @@ async def drive(
         if recorder is not None:
             if client.recreated != recorded_recreated or client.opening is not recorded_opening:
                 recorded_recreated, recorded_opening = client.recreated, client.opening
-                opening = recorded_opening
-                recorder.write(
-                    "start",
-                    prompt=opening.prompt,
-                    frames=opening.frames,
-                    timestamp=opening.timestamp,
-                    intrinsics=opening.intrinsics,
-                    poses=opening.poses,
-                    reply=None,
-                    told=None,
-                    rtt_ms=None,
-                )
+                record_start(recorder, recorded_opening)
             recorder.write(
                 "step",
                 frames=wire,
@@ -165,6 +145,23 @@ async def drive(
         moves=client.moves,
         watchdog_stops=len(watchdog.stops),
         stale_replies=watchdog.stale_replies,
+    )
+
+
+def record_start(
+    recorder: Recorder, opening: Opening, reply: dict | None = None, told: Any = None, rtt_ms: float | None = None
+) -> None:
+    """A session opened from `opening`: the first one (with its reply), or one the client opened again."""
+    recorder.write(
+        "start",
+        prompt=opening.prompt,
+        frames=opening.frames,
+        timestamp=opening.timestamp,
+        intrinsics=opening.intrinsics,
+        poses=opening.poses,
+        reply=reply,
+        told=told,
+        rtt_ms=rtt_ms,
     )
 
 

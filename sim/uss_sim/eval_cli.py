@@ -163,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     check_episode_arguments(parser, args)
     if policy_name == "csrt" and args.prompt == "text":
         parser.error("--policy csrt needs a spatial prompt (box, point or mask): CSRT starts from a box")
+    if args.jpeg is not None and policy_name != "server":
+        parser.error("--jpeg is how frames go to a server: it needs --server")
     if args.jpeg is not None and not 1 <= args.jpeg <= 100:
         parser.error(f"--jpeg QUALITY must be in 1..100, got {args.jpeg}")
     note_split_prompt("uss-eval", args)
@@ -172,8 +174,6 @@ def main(argv: list[str] | None = None) -> int:
                 policy_name, url=args.server, timeout=args.timeout, token=args.token, jpeg_quality=args.jpeg
             )
         else:
-            if args.jpeg is not None:
-                parser.error("--jpeg is how frames go to a server: it needs --server")
             policy = make_policy(policy_name)
     except ValueError as exc:
         parser.error(str(exc))
