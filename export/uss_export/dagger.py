@@ -3,7 +3,9 @@ state with the teacher, and write the episodes in `uss-sim-data`'s format for re
 
     uss-serve --model runs/main/uss.onnx --port 8011 &
     uss-dagger --server ws://127.0.0.1:8011 --out runs/dagger --split dt --episodes 40 --seed 500000
-    uss-train --init runs/main/uss.pt --data runs/data --data runs/dagger --out runs/dagger/uss.pt --steps 600
+
+`uss-train` runs its recipe's rounds this way (the `dagger` and `dagger2` stages) and trains the next stage on
+the teacher's episodes and the rollouts.
 
 The policy drives (through a running uss-serve, so the states are exactly those the shipped model reaches,
 fallback and velocity limits included); with --beta a step executes the teacher's command instead with that
@@ -101,7 +103,7 @@ def collect(
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog="uss-dagger", description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+        prog="uss-dagger", description=__doc__.split("\n\n")[0].replace("\n", " "), formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
     p.add_argument("--server", default=None, help="uss-serve WebSocket address of the policy to roll out")
     p.add_argument(
