@@ -6,7 +6,7 @@ Build the extension in release mode first (`pip install . --no-deps`, the maturi
 Every contender runs on one thread (torch, OpenCV and the extension are pinned to 1), and the contenders
 of one benchmark are timed in interleaved rounds so that load from other processes hits them alike.
 Each benchmark first checks that its contenders agree, then prints median milliseconds and the speed-up
-of uss_serve.core over each baseline, next to the issue's target ratio.
+of uss_serve.core over each baseline, next to the speed-up it is meant to reach.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ class Result:
     name: str
     ours_ms: float
     baselines_ms: dict[str, float]  # baseline name -> median ms
-    targets: dict[str, float]  # baseline name -> speed-up the issue asks for
+    targets: dict[str, float]  # baseline name -> speed-up it is meant to reach
     notes: list[str] = field(default_factory=list)
 
     def ratios(self) -> dict[str, float]:
@@ -191,7 +191,7 @@ def bench_jpeg_views(repeats: int) -> Result:
         {"full-size decode + resize": ms["444 full"], "Pillow draft + resize": ms["444 pil"]},
         {"full-size decode + resize": 3.0, "Pillow draft + resize": 1.0},
         [
-            f"{kib:.0f} KiB for the three views; the issue's goal is 2 ms for the three, here "
+            f"{kib:.0f} KiB for the three views; the goal is 2 ms for the three, here "
             f"{ms['444 scaled']:.2f} ms (scaled) against {ms['444 full']:.2f} ms (full size)",
             f"4:2:0 views: scaled {ms['420 scaled']:.2f} ms, full size {ms['420 full']:.2f} ms "
             f"({ms['420 full'] / ms['420 scaled']:.2f}x), Pillow draft {ms['420 pil']:.2f} ms "
