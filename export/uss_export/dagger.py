@@ -103,7 +103,9 @@ def collect(
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog="uss-dagger", description=__doc__.split("\n\n")[0].replace("\n", " "), formatter_class=argparse.ArgumentDefaultsHelpFormatter
+        prog="uss-dagger",
+        description=__doc__.split("\n\n")[0].replace("\n", " "),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--server", default=None, help="uss-serve WebSocket address of the policy to roll out")
     p.add_argument(

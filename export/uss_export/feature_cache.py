@@ -49,8 +49,8 @@ class EncoderFeatureCache:
         if trains:
             raise ValueError(
                 f"feature cache: the image encoder trains ({len(trains)} tensors, e.g. {trains[0]}); "
-                "cached features would go stale (train with --trainable-blocks 0, or without the "
-                "cache)"
+                "cached features would go stale (keep it frozen, `--set optimiser.trainable_vision_blocks=0`, "
+                "or train without the cache)"
             )
         self.model, self.store, self.device = model, store, torch.device(device)
         self.fingerprint = encoder_fingerprint(model)
