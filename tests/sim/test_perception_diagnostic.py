@@ -14,7 +14,7 @@ from uss_export.exporter import export_model
 from uss_export.model import USS
 from uss_sim.dataset_cli import main as sim_data_main
 from uss_sim.diagnostics.cli import main as diagnose
-from uss_sim.diagnostics.perception import auroc, person_tokens
+from uss_sim.diagnostics.perception import agreement, auroc, person_tokens, target_bearing
 
 from uss_serve.model_config import get_config
 
@@ -33,6 +33,24 @@ def test_person_tokens_are_the_patches_a_person_covers():
     tokens = person_tokens(people, grid=2)
     assert set(tokens) == {0, 2}
     assert tokens[0].tolist() == [0] and tokens[2].tolist() == [3]
+
+
+def test_agreement_is_the_correlation_and_the_slope_of_estimate_on_truth():
+    truth = [-0.4, -0.1, 0.2, 0.5]
+    correlation, slope = agreement([(0.5 * t, t) for t in truth])  # a plan that turns half as far
+    assert correlation == pytest.approx(1.0) and slope == pytest.approx(0.5)
+    correlation, slope = agreement([(-t + 0.1, t) for t in truth])
+    assert correlation == pytest.approx(-1.0) and slope == pytest.approx(-1.0)
+    assert agreement([(0.1, 0.2), (0.3, 0.4)]) == (None, None)  # too few frames
+    assert agreement([(0.0, t) for t in truth]) == (None, None)  # a constant estimate has no correlation
+
+
+def test_target_bearing_is_in_the_robot_frame_and_wrapped():
+    facing_north = np.array([1.0, 1.0, np.pi / 2])  # (x, y, yaw): +yaw counter-clockwise from +x
+    assert target_bearing(facing_north, np.array([1.0, 3.0, 0.0])) == pytest.approx(0.0)  # straight ahead
+    assert target_bearing(facing_north, np.array([0.0, 1.0, 0.0])) == pytest.approx(np.pi / 2)  # on its left
+    behind_right = target_bearing(np.array([0.0, 0.0, 3.0]), np.array([-1.0, -1.0, 0.0]))  # -3pi/4 - 3, wrapped
+    assert behind_right == pytest.approx(-3 * np.pi / 4 - 3.0 + 2 * np.pi)
 
 
 @pytest.fixture(scope="module")
@@ -62,6 +80,11 @@ def test_a_replay_reports_every_view(recorded, exported, tmp_path, capsys):
     front = rows[0]
     assert front["visible"] > 0 and (front["presence_auroc"] is None or 0 <= front["presence_auroc"] <= 1)
     assert "| dt | front | 7 |" in out.with_suffix(".md").read_text()
+    [plan] = report["plan"]  # the plan's readings over the frames the front camera shows the target in
+    assert plan["split"] == "dt" and plan["frames"] == front["visible"]
+    for key in ("bearing_correlation", "bearing_slope", "forward_correlation", "forward_slope"):
+        assert plan[key] is None or np.isfinite(plan[key])
+    assert "What the plan reads" in out.with_suffix(".md").read_text()
     assert diagnose(["perception", "--model", str(exported), "--data", str(tmp_path), "--no-progress"]) == 2
     assert "no episodes" in capsys.readouterr().err
 

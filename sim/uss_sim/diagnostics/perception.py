@@ -17,6 +17,12 @@ left, right) and per split it reports:
   the head could read off its tokens. With a twin present (AT) this is the prompt's identity, without (DT)
   its appearance.
 
+And per split, over the frames where the front camera shows the target, what the **plan** reads of the two things
+the velocity rule turns into a command: the correlation and slope (least squares, plan on truth) of the last
+waypoint's bearing against the target's bearing (the yaw rate), and of the first waypoint's forward offset against
+the teacher's label (the forward speed). A slope well under 1 is a plan that turns and speeds up by less than it
+should.
+
 The teacher drove these frames, so they are the states a good follower is in; a model's own rollouts differ.
 """
 
@@ -55,6 +61,32 @@ class ViewTally:
     visible: list[bool] = field(default_factory=list)
     reid_first: int = 0  # frames where the target's best token beat every other person's
     reid_frames: int = 0  # frames with the target and at least one other person in view
+
+
+@dataclass
+class PlanTally:
+    """Per split, over frames where the front camera shows the target: the plan's readings and the truth."""
+
+    bearing: list[tuple[float, float]] = field(default_factory=list)  # (plan's last waypoint, target), radians
+    forward: list[tuple[float, float]] = field(default_factory=list)  # (plan's w_0.x, label's w_0.x), metres
+
+
+def agreement(pairs: list[tuple[float, float]]) -> tuple[float | None, float | None]:
+    """(correlation, slope of estimate on truth) of (estimate, truth) pairs; None where they cannot be had."""
+    if len(pairs) < 3:
+        return None, None
+    estimate, truth = np.asarray(pairs, np.float64).T
+    if estimate.std() == 0 or truth.std() == 0:
+        return None, None
+    slope = float(np.cov(estimate, truth)[0, 1] / truth.var(ddof=1))
+    return float(np.corrcoef(estimate, truth)[0, 1]), slope
+
+
+def target_bearing(robot_pose: np.ndarray, target_pose: np.ndarray) -> float:
+    """The target's bearing in the robot frame (radians, +left) from world poses (x, y, yaw)."""
+    x, y, yaw = (float(v) for v in robot_pose)
+    heading = np.arctan2(float(target_pose[1]) - y, float(target_pose[0]) - x) - yaw
+    return float((heading + np.pi) % (2 * np.pi) - np.pi)
 
 
 def auroc(scores: np.ndarray, labels: np.ndarray) -> float | None:
@@ -112,7 +144,7 @@ class Replay:
         self.has_target_head = "target_logits" in engine.step_outputs
 
     def episode(self, episode: dict, kind: str, every: int):
-        """Yield (frame index, presence [v], token scores [v, p]) for frames 1, 1 + every, ..."""
+        """Yield (frame index, presence [v], token scores [v, p], waypoints [m, 2]) for frames 1, 1 + every, ..."""
         cfg = self.engine.config
         state = TrackState(self.engine, VelocityLimits())
         spec = parse_prompt(episode_prompt(episode, kind), cfg.views, self.tokenizer, cfg.max_text_nouns)
@@ -133,7 +165,7 @@ class Replay:
                 tokens = outputs["frame_tokens"][0]  # [v, p, c]
                 tokens = tokens / np.linalg.norm(tokens, axis=-1, keepdims=True).clip(1e-9)
                 scores = tokens @ template  # [v, p]
-            yield t, presence, scores
+            yield t, presence, scores, outputs["waypoints"][0]
 
     def _template(self, episode: dict, state: TrackState) -> np.ndarray:
         """The prompt mask's mean frame token on the first frame, unit length [c]."""
@@ -154,6 +186,7 @@ def measure(model: Path, data: Path, kind: str, every: int, progress: bool = Tru
     replay = Replay(engine)
     grid = engine.config.grid
     tallies: dict[tuple[str, int], ViewTally] = {}
+    plans: dict[str, PlanTally] = {}
     files = sorted(data.glob("*.npz"))
     if not files:
         raise FileNotFoundError(f"--data: no episodes (*.npz) in {data} (record some with uss-sim-data)")
@@ -161,7 +194,12 @@ def measure(model: Path, data: Path, kind: str, every: int, progress: bool = Tru
     for i, path in enumerate(files):
         episode = load_episode(path)
         split = episode["meta"]["split"]
-        for t, presence, scores in replay.episode(episode, kind, every):
+        for t, presence, scores, waypoints in replay.episode(episode, kind, every):
+            if episode["visibility"][t, 0]:
+                plan = plans.setdefault(split, PlanTally())
+                truth = target_bearing(episode["robot_pose"][t], episode["target_pose"][t])
+                plan.bearing.append((float(np.arctan2(waypoints[-1, 1], waypoints[-1, 0])), truth))
+                plan.forward.append((float(waypoints[0, 0]), float(episode["waypoints"][t, 0, 0])))
             for v in range(engine.config.views):
                 tally = tallies.setdefault((split, v), ViewTally())
                 tally.presence.append(float(presence[v]))
@@ -173,10 +211,12 @@ def measure(model: Path, data: Path, kind: str, every: int, progress: bool = Tru
                     tally.reid_first += int(all(best[0] > s for k, s in best.items() if k != 0))
         if progress:
             print(f"  {i + 1}/{len(files)} episodes ({time.perf_counter() - started:.0f} s)", file=sys.stderr)
-    return summarise(tallies, model, kind, replay.has_target_head)
+    return summarise(tallies, plans, model, kind, replay.has_target_head)
 
 
-def summarise(tallies: dict[tuple[str, int], ViewTally], model: Path, kind: str, has_head: bool) -> dict:
+def summarise(
+    tallies: dict[tuple[str, int], ViewTally], plans: dict[str, PlanTally], model: Path, kind: str, has_head: bool
+) -> dict:
     rows = []
     for (split, v), tally in sorted(tallies.items()):
         p, y = np.asarray(tally.presence), np.asarray(tally.visible)
@@ -194,8 +234,21 @@ def summarise(tallies: dict[tuple[str, int], ViewTally], model: Path, kind: str,
                 "reid_rank1": tally.reid_first / tally.reid_frames if tally.reid_frames else None,
             }
         )
+    plan_rows = []
+    for split, plan in sorted(plans.items()):
+        bearing, forward = agreement(plan.bearing), agreement(plan.forward)
+        plan_rows.append(
+            {
+                "split": split,
+                "frames": len(plan.bearing),
+                "bearing_correlation": bearing[0],
+                "bearing_slope": bearing[1],
+                "forward_correlation": forward[0],
+                "forward_slope": forward[1],
+            }
+        )
     score = "target_logits" if has_head else "cosine to the prompt template"
-    return {"model": model.name, "prompt": kind, "reid_score": score, "rows": rows}
+    return {"model": model.name, "prompt": kind, "reid_score": score, "rows": rows, "plan": plan_rows}
 
 
 def markdown(report: dict) -> str:
@@ -213,13 +266,25 @@ def markdown(report: dict) -> str:
             f"| {r['split']} | {r['view']} | {r['frames']} | {r['visible']} | {f(r['presence_auroc'])} | "
             f"{f(r['recall'])} | {f(r['precision'])} | {r['reid_frames']} | {f(r['reid_rank1'])} |"
         )
+    lines += [
+        "",
+        "What the plan reads where the front camera shows the target (correlation / slope against the truth)",
+        "",
+        "| split | frames | last waypoint's bearing (yaw rate) | first waypoint's forward offset (speed) |",
+        "| --- | --- | --- | --- |",
+    ]
+    for r in report["plan"]:
+        lines.append(
+            f"| {r['split']} | {r['frames']} | {f(r['bearing_correlation'])} / {f(r['bearing_slope'])} | "
+            f"{f(r['forward_correlation'])} / {f(r['forward_slope'])} |"
+        )
     return "\n".join(lines) + "\n"
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         NAME,
-        help="presence and re-identification per view on recorded frames, before any closed loop",
+        help="presence, re-identification and the plan's readings per view on recorded frames, before any closed loop",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
