@@ -70,6 +70,23 @@ class PlanTally:
     bearing: list[tuple[float, float]] = field(default_factory=list)  # (plan's last waypoint, target), radians
     forward: list[tuple[float, float]] = field(default_factory=list)  # (plan's w_0.x, label's w_0.x), metres
 
+    def add(self, episode: dict, t: int, waypoints: np.ndarray) -> None:
+        """Frame t of `episode` and the plan [m, 2] the model made there."""
+        truth = target_bearing(episode["robot_pose"][t], episode["target_pose"][t])
+        self.bearing.append((float(np.arctan2(waypoints[-1, 1], waypoints[-1, 0])), truth))
+        self.forward.append((float(waypoints[0, 0]), float(episode["waypoints"][t, 0, 0])))
+
+    def row(self, split: str) -> dict:
+        (bearing_r, bearing_slope), (forward_r, forward_slope) = agreement(self.bearing), agreement(self.forward)
+        return {
+            "split": split,
+            "frames": len(self.bearing),
+            "bearing_correlation": bearing_r,
+            "bearing_slope": bearing_slope,
+            "forward_correlation": forward_r,
+            "forward_slope": forward_slope,
+        }
+
 
 def agreement(pairs: list[tuple[float, float]]) -> tuple[float | None, float | None]:
     """(correlation, slope of estimate on truth) of (estimate, truth) pairs; None where they cannot be had."""
@@ -196,10 +213,7 @@ def measure(model: Path, data: Path, kind: str, every: int, progress: bool = Tru
         split = episode["meta"]["split"]
         for t, presence, scores, waypoints in replay.episode(episode, kind, every):
             if episode["visibility"][t, 0]:
-                plan = plans.setdefault(split, PlanTally())
-                truth = target_bearing(episode["robot_pose"][t], episode["target_pose"][t])
-                plan.bearing.append((float(np.arctan2(waypoints[-1, 1], waypoints[-1, 0])), truth))
-                plan.forward.append((float(waypoints[0, 0]), float(episode["waypoints"][t, 0, 0])))
+                plans.setdefault(split, PlanTally()).add(episode, t, waypoints)
             for v in range(engine.config.views):
                 tally = tallies.setdefault((split, v), ViewTally())
                 tally.presence.append(float(presence[v]))
@@ -234,19 +248,7 @@ def summarise(
                 "reid_rank1": tally.reid_first / tally.reid_frames if tally.reid_frames else None,
             }
         )
-    plan_rows = []
-    for split, plan in sorted(plans.items()):
-        bearing, forward = agreement(plan.bearing), agreement(plan.forward)
-        plan_rows.append(
-            {
-                "split": split,
-                "frames": len(plan.bearing),
-                "bearing_correlation": bearing[0],
-                "bearing_slope": bearing[1],
-                "forward_correlation": forward[0],
-                "forward_slope": forward[1],
-            }
-        )
+    plan_rows = [plan.row(split) for split, plan in sorted(plans.items())]
     score = "target_logits" if has_head else "cosine to the prompt template"
     return {"model": model.name, "prompt": kind, "reid_score": score, "rows": rows, "plan": plan_rows}
 
