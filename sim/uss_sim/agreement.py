@@ -23,6 +23,16 @@ from .teacher import Teacher
 AXES = ("vx", "vy", "yaw_rate")  # robot frame: m/s forward, m/s left, rad/s counter-clockwise
 
 
+def correlation_and_slope(estimate: np.ndarray, truth: np.ndarray) -> tuple[float | None, float | None]:
+    """Pearson correlation of `estimate` with `truth` and the least-squares slope of estimate on truth; (None,
+    None) where either is constant."""
+    estimate, truth = np.asarray(estimate, np.float64), np.asarray(truth, np.float64)
+    if estimate.std() <= 1e-9 or truth.std() <= 1e-9:
+        return None, None
+    slope = float(np.cov(estimate, truth)[0, 1] / truth.var(ddof=1))
+    return float(np.corrcoef(estimate, truth)[0, 1]), slope
+
+
 @dataclass
 class CommandAgreement:
     teacher: Teacher = field(default_factory=Teacher)
@@ -49,7 +59,7 @@ class CommandAgreement:
         out = {}
         for i, axis in enumerate(AXES):
             a, b = ours[:, i], theirs[:, i]
-            corr = float(np.corrcoef(a, b)[0, 1]) if a.std() > 1e-9 and b.std() > 1e-9 else None
+            corr = correlation_and_slope(a, b)[0]
             out[axis] = {
                 "policy_mean": float(a.mean()),
                 "teacher_mean": float(b.mean()),

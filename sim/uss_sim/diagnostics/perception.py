@@ -45,8 +45,9 @@ from uss_serve.tokenizer import ClipTokenizer
 from uss_serve.track_state import TrackState
 from uss_serve.velocity import VelocityLimits
 
+from ..agreement import correlation_and_slope
 from ..dataset import load_episode
-from ..geometry import VIEW_NAMES
+from ..geometry import VIEW_NAMES, world_to_robot_xy
 
 NAME = "perception"
 PERSON_TOKEN_COVER = 0.25  # a token is a person's when that person covers at least this share of its patch
@@ -93,17 +94,13 @@ def agreement(pairs: list[tuple[float, float]]) -> tuple[float | None, float | N
     if len(pairs) < 3:
         return None, None
     estimate, truth = np.asarray(pairs, np.float64).T
-    if estimate.std() == 0 or truth.std() == 0:
-        return None, None
-    slope = float(np.cov(estimate, truth)[0, 1] / truth.var(ddof=1))
-    return float(np.corrcoef(estimate, truth)[0, 1]), slope
+    return correlation_and_slope(estimate, truth)
 
 
 def target_bearing(robot_pose: np.ndarray, target_pose: np.ndarray) -> float:
-    """The target's bearing in the robot frame (radians, +left) from world poses (x, y, yaw)."""
-    x, y, yaw = (float(v) for v in robot_pose)
-    heading = np.arctan2(float(target_pose[1]) - y, float(target_pose[0]) - x) - yaw
-    return float((heading + np.pi) % (2 * np.pi) - np.pi)
+    """The target's bearing in the robot frame (radians, +left, in (-pi, pi]) from world poses (x, y, yaw)."""
+    x, y = world_to_robot_xy(np.asarray(robot_pose, np.float64), np.asarray(target_pose[:2], np.float64))
+    return float(np.arctan2(y, x))
 
 
 def auroc(scores: np.ndarray, labels: np.ndarray) -> float | None:
