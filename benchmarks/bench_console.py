@@ -91,8 +91,9 @@ def main() -> int:
     with ServerProcess(model=args.model, threads=0) as server:
         import httpx
 
-        views = httpx.get(server.http + P.HTTP_MODEL).json()["views"]
-        frames = encode_sets(synthetic_frames(views, (width, height)), JpegEncoder(85))
+        metadata = httpx.get(server.http + P.HTTP_MODEL).json()
+        jpeg = JpegEncoder(85, model_input=tuple(metadata["input_size"]))
+        frames = encode_sets(synthetic_frames(metadata["views"], (width, height)), jpeg)
         browser = chromium()
         try:
             fps = {"closed": [], "browser": [], "poller": []}

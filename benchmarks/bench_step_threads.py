@@ -61,7 +61,7 @@ class Steps:
             "poses": np.tile(np.array([0, 0, 0, 1, 0, 0, 0], np.float32), (1, v, 1)),
             "geometry_valid": np.zeros(1, bool),
         }
-        self.frame_sets = encode_sets(synthetic_frames(v, (480, 640), 8), JpegEncoder())
+        self.frame_sets = encode_sets(synthetic_frames(v, (480, 640), 8), JpegEncoder(model_input=self.size))
 
     def run(self, spinning: bool, rust_threads: int, steps: int, warmup: int = 20) -> tuple[float, float, float]:
         """(median decode ms, median graph ms, mean step ms) over `steps` steps after `warmup`."""

@@ -258,7 +258,8 @@ def main(argv: list[str] | None = None) -> int:
         views = args.views or baseline.views
         if views != baseline.views:
             raise BaselineUnavailable(f"--views {views}: the model takes {baseline.views} views per step")
-        frames = encode_sets(synthetic_frames(views, args.size), JpegEncoder(args.jpeg_quality) if args.jpeg else None)
+        jpeg = JpegEncoder(args.jpeg_quality, model_input=baseline.size) if args.jpeg else None  # as the client encodes
+        frames = encode_sets(synthetic_frames(views, args.size), jpeg)
     except (BaselineUnavailable, JpegUnavailable) as exc:
         _say({"available": False, "reason": str(exc)})
         return EXIT_UNAVAILABLE

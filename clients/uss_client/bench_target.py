@@ -54,7 +54,7 @@ def open_target(args: argparse.Namespace) -> Target:
     views = args.views or metadata["views"]
     if views != metadata["views"]:
         raise ValueError(f"--views {views}: the server's model takes {metadata['views']} views per step")
-    jpeg = JpegEncoder(args.jpeg_quality) if args.jpeg else None
+    jpeg = JpegEncoder(args.jpeg_quality, model_input=tuple(metadata["input_size"])) if args.jpeg else None
     frames = encode_sets(synthetic_frames(views, size), jpeg)  # the baseline process makes the same ones
     started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     target = Target(base, stream_url(base), metadata, views, size, jpeg, frames, started, machine())

@@ -69,6 +69,7 @@ async def drive(
 
     metadata = client.metadata or await client.connect()
     check_views(metadata, source)
+    encoder.match_model(metadata)
     if prompt is None and metadata.get("protocol_version", 1) < 3:
         raise ValueError("the server speaks protocol version < 3: it has no console to name the target on")
     first, wire = await read()

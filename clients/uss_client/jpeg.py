@@ -33,18 +33,22 @@ class JpegEncoder:
     """Encodes uint8 RGB frames to JPEG bytes with the best available library.
 
     quality: 1..100 (libjpeg's scale); 85 keeps the model's 128-512 px input visually unchanged.
-    Chroma is kept at full resolution (4:4:4) by either library (Pillow would subsample it 4:2:0 by default), so
-    the model sees the same colours whichever is installed, and the closest to the raw frames it is evaluated on.
+    Chroma is subsampled 4:2:0 only where the model's input (`model_input`, (h, w) pixels, from the server's
+    metadata) is at most half the frame on both axes: the half-resolution chroma then still covers every pixel the
+    server shrinks the frame to, the message is about 30% smaller and the server decodes it about 1.5x as fast
+    (`benchmarks/bench_core.py`). Otherwise, and while the model is not known, chroma stays at full resolution
+    (4:4:4), the closest to the raw frames the model is evaluated on. Either library encodes the same way.
     backend: "auto" (simplejpeg, then Pillow), "simplejpeg" or "pillow".
     """
 
-    def __init__(self, quality: int = 85, backend: str = "auto") -> None:
+    def __init__(self, quality: int = 85, backend: str = "auto", model_input: tuple[int, int] | None = None) -> None:
         if not isinstance(quality, int) or isinstance(quality, bool) or not 1 <= quality <= 100:
             raise ValueError(f"--jpeg-quality must be an int in 1..100, got {quality!r}")
         if backend not in ("auto", "simplejpeg", "pillow"):
             raise ValueError(f"jpeg backend must be 'auto', 'simplejpeg' or 'pillow', got {backend!r}")
         self.quality = quality
         self.backend = self._pick(backend)
+        self.model_input = model_input
 
     @staticmethod
     def _pick(backend: str) -> str:
@@ -62,16 +66,26 @@ class JpegEncoder:
             raise JpegUnavailable(f"JPEG frames need simplejpeg or Pillow, neither is here: {INSTALL_HINT}") from None
         return "pillow"
 
+    def subsampling(self, frame_hw: tuple[int, int]) -> str:
+        """ "420" where half of a frame of `frame_hw` (h, w) still covers the model's input on both axes, else "444"."""
+        if self.model_input is None:
+            return "444"
+        return "420" if all(side >= 2 * want for side, want in zip(frame_hw, self.model_input, strict=True)) else "444"
+
     def encode(self, frame: np.ndarray) -> bytes:
         frame = check_rgb_frame(frame)
+        chroma = self.subsampling(frame.shape[:2])
         if self.backend == "simplejpeg":
             import simplejpeg
 
-            return simplejpeg.encode_jpeg(frame, quality=self.quality, colorspace="RGB")
+            return simplejpeg.encode_jpeg(frame, quality=self.quality, colorspace="RGB", colorsubsampling=chroma)
         from PIL import Image
 
         buf = io.BytesIO()
-        Image.fromarray(frame, mode="RGB").save(buf, format="JPEG", quality=self.quality, subsampling=0)  # 4:4:4
+        pillow_subsampling = {"444": 0, "420": 2}[chroma]
+        Image.fromarray(frame, mode="RGB").save(
+            buf, format="JPEG", quality=self.quality, subsampling=pillow_subsampling
+        )
         return buf.getvalue()
 
 
@@ -84,6 +98,12 @@ class FrameEncoder:
     @property
     def description(self) -> str:
         return "raw uint8 RGB" if self.jpeg is None else f"JPEG q{self.jpeg.quality} ({self.jpeg.backend})"
+
+    def match_model(self, metadata: dict) -> None:
+        """Encode for the model the server's metadata describes (its `input_size` sets the chroma rule)."""
+        size = metadata.get("input_size")
+        if self.jpeg is not None and isinstance(size, list | tuple) and len(size) == 2:
+            self.jpeg.model_input = (int(size[0]), int(size[1]))
 
     def encode(self, frames: Sequence[np.ndarray]) -> list[np.ndarray | bytes]:
         checked = [check_rgb_frame(f, f"frames[{i}]") for i, f in enumerate(frames)]

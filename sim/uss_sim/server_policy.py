@@ -61,6 +61,7 @@ class ServerPolicy:
                 f"the server's model does not take {prompt!r} prompts (it takes {metadata['prompt_types']})"
             )
         message = protocol_prompt(robot.prompts, prompt)
+        self.encoder.match_model(metadata)
         frames = self.encoder.encode(list(robot.frames()))
         reply = self.session.start(message, frames, self._timestamp(robot), robot.intrinsics, robot.poses)
         self._pending = reply["result"]

@@ -1,6 +1,7 @@
 """`uss-robot` against a real `uss-serve` on loopback: a full run per prompt type from a video (and an image
 folder), JPEG vs raw frames, record then replay, and the stop paths (Ctrl-C, a crash inside the loop)."""
 
+import io
 import json
 import os
 import signal
@@ -11,7 +12,7 @@ import time
 import cv2
 import numpy as np
 import pytest
-from PIL import Image
+from PIL import Image, JpegImagePlugin
 from server_harness import model_config, model_file
 from uss_client import protocol as P
 from uss_client.controllers import CommandLimits
@@ -136,6 +137,34 @@ def test_jpeg_and_raw_frames_give_the_same_waypoints(server, views, video, tmp_p
     diff = np.abs(runs["raw"] - runs["jpeg"]).max()
     assert diff < 0.1, diff
     assert np.abs(runs["raw"][1:] - runs["raw"][:-1]).max() > 5 * diff
+
+
+def test_views_twice_the_model_input_go_out_with_subsampled_chroma(server, views, tmp_path):
+    """The client learns the model's input size from the server and subsamples chroma (4:2:0) where half of
+    a frame still covers it; the recording holds the bytes exactly as they went on the wire."""
+    side = 2 * model_config(model_file()).image_size
+    folder = tmp_path / "views"
+    folder.mkdir()
+    coarse = np.random.default_rng(7).integers(0, 256, (side // 8, side // 8, 3), dtype=np.uint8)
+    for i in range(STEPS + 1):
+        Image.fromarray(np.roll(coarse, i, axis=1)).resize((side, side), Image.BILINEAR).save(folder / f"{i:02d}.png")
+    record = tmp_path / "run.ussrec"
+    source = ["--source", "images"] + [a for _ in range(views) for a in ("--input", str(folder))]
+    assert (
+        robot(
+            server,
+            views,
+            source,
+            ["--point", f"{side // 2},{side // 2}"],
+            tmp_path / "log.jsonl",
+            "--record",
+            str(record),
+        )
+        == 0
+    )
+    frames = [f for r in list(read_records(record))[1:] for f in r["frames"]]
+    assert len(frames) == (STEPS + 1) * views
+    assert {JpegImagePlugin.get_sampling(Image.open(io.BytesIO(f))) for f in frames} == {2}  # 4:2:0
 
 
 def test_record_then_replay_reproduces_the_replies(server, views, video, tmp_path, capsys):

@@ -72,3 +72,24 @@ def test_jpeg_encoder_backends_agree_and_raw_frames_pass_as_they_are():
         JpegEncoder(0)
     with pytest.raises(ValueError, match=r"frames\[0\] must be a uint8 \[H, W, 3\] RGB array, got float32"):
         FrameEncoder(None).encode([frame.astype(np.float32)])
+
+
+def _sampling(encoder: FrameEncoder, frame: np.ndarray) -> int:
+    """The chroma subsampling of `frame` as `encoder` puts it on the wire: 0 for 4:4:4, 2 for 4:2:0."""
+    return JpegImagePlugin.get_sampling(Image.open(io.BytesIO(encoder.encode([frame])[0])))
+
+
+def test_chroma_is_subsampled_only_where_half_the_frame_still_covers_the_model_input():
+    frame = _smooth(4, 48, 64)  # h 48, w 64
+    for backend in ("simplejpeg", "pillow"):
+        encoder = FrameEncoder(JpegEncoder(90, backend))
+        assert _sampling(encoder, frame) == 0, backend  # the model is not known yet: full chroma
+        encoder.match_model({"input_size": [24, 32]})  # exactly half the frame: 4:2:0 loses nothing it sees
+        assert _sampling(encoder, frame) == 2, backend
+        encoder.match_model({"input_size": [25, 32]})  # half the frame's height falls short of the input
+        assert _sampling(encoder, frame) == 0, backend
+        encoder.match_model({"input_size": [16, 33]})
+        assert _sampling(encoder, frame) == 0, backend
+    raw = FrameEncoder(None)
+    raw.match_model({"input_size": [24, 32]})  # nothing to set for raw frames
+    np.testing.assert_array_equal(raw.encode([frame])[0], frame)
