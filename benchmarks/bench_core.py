@@ -159,14 +159,15 @@ def pil_draft_numpy(jpeg: bytes, size: int) -> np.ndarray:
 
 
 def bench_jpeg_views(repeats: int) -> Result:
-    """Three 640x480 JPEG views (quality 85, 4:4:4 as the robot client encodes them) -> normalised 3x3x128x128
-    float32, the default model's input: the DCT-scaled fused path (1/2 here) against the full-size decode then
-    resize (decode_jpeg per view, then preprocess) and against Pillow's draft decode then resize."""
+    """Three 640x480 JPEG views (quality 85; 4:2:0 as the robot client encodes views twice the model input, 4:4:4
+    as it encodes smaller ones) -> normalised 3x3x128x128 float32, the default model's input: the DCT-scaled fused
+    path (1/2 here) against the full-size decode then resize (decode_jpeg per view, then preprocess) and against
+    Pillow's draft decode then resize."""
     size = 128
     out = np.empty((3, 3, size, size), np.float32)
     views = {
         ss: [simplejpeg.encode_jpeg(camera_frame(480, 640, v), quality=85, colorsubsampling=ss) for v in range(3)]
-        for ss in ("444", "420")
+        for ss in ("420", "444")
     }
 
     def contenders(jpegs: list[bytes]) -> dict[str, Callable[[], object]]:
@@ -184,18 +185,18 @@ def bench_jpeg_views(repeats: int) -> Result:
         assert diff.max() <= 3 * level + 1e-5 and diff.mean() <= 0.5 * level, (diff.max() / level, diff.mean() / level)
     timed = {f"{ss} {name}": fn for ss, jpegs in views.items() for name, fn in contenders(jpegs).items()}
     ms = time_interleaved(timed, repeats)
-    kib = sum(len(j) for j in views["444"]) / 1024
+    kib = sum(len(j) for j in views["420"]) / 1024
     return Result(
-        "3 JPEG views 640x480 4:4:4 -> 3x3x128x128 f32",
-        ms["444 scaled"],
-        {"full-size decode + resize": ms["444 full"], "Pillow draft + resize": ms["444 pil"]},
+        "3 JPEG views 640x480 4:2:0 -> 3x3x128x128 f32",
+        ms["420 scaled"],
+        {"full-size decode + resize": ms["420 full"], "Pillow draft + resize": ms["420 pil"]},
         {"full-size decode + resize": 3.0, "Pillow draft + resize": 1.0},
         [
             f"{kib:.0f} KiB for the three views; the goal is 2 ms for the three, here "
-            f"{ms['444 scaled']:.2f} ms (scaled) against {ms['444 full']:.2f} ms (full size)",
-            f"4:2:0 views: scaled {ms['420 scaled']:.2f} ms, full size {ms['420 full']:.2f} ms "
-            f"({ms['420 full'] / ms['420 scaled']:.2f}x), Pillow draft {ms['420 pil']:.2f} ms "
-            f"({ms['420 pil'] / ms['420 scaled']:.2f}x)",
+            f"{ms['420 scaled']:.2f} ms (scaled) against {ms['420 full']:.2f} ms (full size)",
+            f"4:4:4 views: scaled {ms['444 scaled']:.2f} ms, full size {ms['444 full']:.2f} ms "
+            f"({ms['444 full'] / ms['444 scaled']:.2f}x), Pillow draft {ms['444 pil']:.2f} ms "
+            f"({ms['444 pil'] / ms['444 scaled']:.2f}x)",
         ],
     )
 
