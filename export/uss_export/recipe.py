@@ -117,12 +117,13 @@ class Recipe:
 
 # The embedded default's recipe. Every departure from the paper's (docs/ARCHITECTURE.md, "Departures from the
 # paper's recipe"): a frozen ImageNet encoder, Xavier planner init, a 20x larger lr with the backbone at the
-# planner's, and the auxiliary token, attention and position terms.
+# planner's, the auxiliary token, attention and position terms, and no world-model loss (its run from nothing
+# tracked better without it: docs/experiments.md, "Does the world-model loss help?").
 _TINY = Recipe(
     name="tiny",
     model="tiny",
     description="the embedded default: the tiny config trained in the simulator on two CPU cores",
-    objective=Objective(lambda_token=1.0, lambda_attn=0.5, lambda_pos=1.0),
+    objective=Objective(lambda_wm=0.0, lambda_token=1.0, lambda_attn=0.5, lambda_pos=1.0),
     optimiser=Optimiser(backbone_lr_mult=1.0, trainable_vision_blocks=0, planner_init="xavier"),
 )
 

@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="FIELD=VALUE",
-        help="change one recipe field by dotted path, e.g. base.steps=1000 or objective.lambda_wm=0 (repeatable)",
+        help="change one recipe field by dotted path, e.g. base.steps=1000 or objective.lambda_wm=0.2 (repeatable)",
     )
     p.add_argument("--until", choices=STAGES, default=None, help="stop after this stage")
     p.add_argument(

@@ -75,9 +75,9 @@ def test_a_rerun_skips_the_stages_done_and_another_recipe_is_refused(run, uss_tr
 def test_recipes_are_listed_shown_and_checked(uss_train_main):
     listed = uss_train_main("--list")
     assert listed.returncode == 0 and "tiny" in listed.stdout and "debug" in listed.stdout
-    shown = uss_train_main("--show", "--set", "base.steps=1000", "--set", "objective.lambda_wm=0")
+    shown = uss_train_main("--show", "--set", "base.steps=1000", "--set", "objective.lambda_wm=0.2")
     recipe = json.loads(shown.stdout)
-    assert recipe["name"] == "tiny" and recipe["base"]["steps"] == 1000 and recipe["objective"]["lambda_wm"] == 0
+    assert recipe["name"] == "tiny" and recipe["base"]["steps"] == 1000 and recipe["objective"]["lambda_wm"] == 0.2
     for args, message in (
         (["--set", "base.stepz=5"], "Stage has no field 'stepz'; did you mean steps?"),
         (["--set", "base.steps=many"], "--set base.steps: expected int, got 'many'"),

@@ -2,9 +2,8 @@
 that ships in the package, against standing still on the same seed.
 
 A closed loop over ~140 steps can drift apart between CPUs (ONNX Runtime's kernels round differently), so
-the test asks for a wide margin over the lower bound rather than for an exact outcome. On the machine that
-trained it the default followed this episode at every step (TR 100 %, success); standing still scores
-far less (figures: README, "Training")."""
+the test asks for a wide margin over the lower bound rather than for an exact outcome. In the README's evaluation
+the default followed this episode for 110 of its 141 steps (TR 0.78) and standing still for 20 of 300 (0.07)."""
 
 import json
 
