@@ -22,12 +22,14 @@ from uss_sim.dataset_cli import main as sim_data_main
 
 from uss_serve.model_config import get_config
 
-# The debug recipe with an encoder that trains its last block (so the feature cache is off) and 4 steps.
+# The debug recipe with an encoder that trains its last block (so the feature cache is off), 4 steps, and the
+# paper's world-model loss on (the debug and tiny recipes leave it out), so that its training path, the EMA
+# target and a checkpoint holding them stay tested.
 RECIPE = dataclasses.replace(
     get_recipe("debug"),
     base=Stage(steps=4, lr=3e-4, warmup=1, seed=0, batch_size=2, loss_steps=2, context_frames=2),
     optimiser=Optimiser(trainable_vision_blocks=1),
-    objective=Objective(lambda_token=1.0, lambda_attn=0.5, lambda_pos=1.0),
+    objective=Objective(lambda_wm=0.2, lambda_token=1.0, lambda_attn=0.5, lambda_pos=1.0),
     probe_windows=3,
 )
 
