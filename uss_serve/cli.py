@@ -14,6 +14,7 @@ from uss_client import protocol as P
 
 from uss_serve import core
 from uss_serve.app import create_app
+from uss_serve.console import PREFIX as CONSOLE_PATH
 from uss_serve.drain import DrainingServer
 from uss_serve.engine import Engine, ModelError
 from uss_serve.settings import DEFAULT_MODEL, Settings
@@ -175,7 +176,9 @@ def main(argv: list[str] | None = None) -> int:
     host, port = sock.getsockname()[:2]
     shown = f"[{host}]" if ":" in host else host
     tls = settings.ssl_certfile is not None
-    address = f"{'https' if tls else 'http'}://{shown}:{port} (WebSocket {'wss' if tls else 'ws'}://{shown}:{port}{P.WS_PATH})"
+    base = f"{'https' if tls else 'http'}://{shown}:{port}"
+    ws_url = f"{'wss' if tls else 'ws'}://{shown}:{port}{P.WS_PATH}"
+    address = f"{base} (WebSocket {ws_url}; operator console {base}{CONSOLE_PATH} in a browser)"
     if settings.token is not None:
         auth = "bearer token required"
     elif settings.loopback_only:

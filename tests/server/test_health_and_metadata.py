@@ -39,6 +39,9 @@ def test_health_ready_and_metrics(server, views):
     assert metric_sample(text, "uss_sessions") >= 1 and metric_sample(text, "uss_ready") == 1
     assert "uss_queue_depth" in text
     assert ("UNTRAINED" in server.ready_line) is untrained and "loopback only" in server.ready_line
+    console = f"{server.http}/console"  # the ready line tells a new user where the console is, and it answers there
+    assert f"operator console {console} in a browser" in server.ready_line
+    assert httpx.get(console, timeout=60).status_code == 200
     assert untrained or "trained weights from" in server.ready_line
 
 
