@@ -117,8 +117,9 @@ class Recipe:
 
 # The embedded default's recipe. Every departure from the paper's (docs/ARCHITECTURE.md, "Departures from the
 # paper's recipe"): a frozen ImageNet encoder, Xavier planner init, a 20x larger lr with the backbone at the
-# planner's, the auxiliary token, attention and position terms, and no world-model loss (its run from nothing
-# tracked better without it: docs/experiments.md, "Does the world-model loss help?").
+# planner's, the auxiliary token, attention and position terms, and no world-model loss (the run that made the
+# embedded default; a single run each way does not separate the loss from the run: docs/experiments.md,
+# "Does the world-model loss help?").
 _TINY = Recipe(
     name="tiny",
     model="tiny",
