@@ -145,8 +145,8 @@ _DEBUG = dataclasses.replace(
 RECIPES: dict[str, Recipe] = {r.name: r for r in (_TINY, _DEBUG)}
 # The DAgger rounds in order, each (its rollouts' folder and recipe field, the stage trained on them). Round k is
 # driven by the model of the stage before it (base for the first), and its stage starts from that model.
-# Two: a third and a fourth raised SR where the target has a twin and collisions among distractors with it
-# (docs/experiments.md, "Do DAgger rounds help, and how many?"). A round is a DaggerRound and a Stage field here.
+# Two: a third evens out runs of other seeds but scores the default's own run below it on held-out seeds (docs/
+# experiments.md, "Do DAgger rounds help, and how many?"). A round is a DaggerRound and a Stage field here.
 ROUNDS = (("dagger", "final"), ("dagger2", "final2"))
 TRAINING_STAGES = ("base", *(stage for _, stage in ROUNDS))  # the recipe's imitation stages, in order
 DEFAULT_RECIPE = "tiny"
