@@ -3,6 +3,7 @@ uss-eval-summary alike. Kept apart from evaluate.py so that the summary tool doe
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 
@@ -13,3 +14,11 @@ def report_paths(name: str | Path) -> tuple[Path, Path]:
     if path.suffix in (".md", ".json"):
         path = path.with_suffix("")
     return path.with_name(path.name + ".md"), path.with_name(path.name + ".json")
+
+
+def write_report(name: str | Path, text: str, report: dict) -> None:
+    """NAME.md holding `text` and NAME.json holding `report`, their folder made if need be."""
+    md, js = report_paths(name)
+    md.parent.mkdir(parents=True, exist_ok=True)
+    md.write_text(text)
+    js.write_text(json.dumps(report, indent=1))

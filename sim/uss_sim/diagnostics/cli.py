@@ -2,6 +2,7 @@
 
 uss-sim-diagnose degraded-teacher --sees front --aim-scale 0.33 --split dt --episodes 20
 uss-sim-diagnose perception --model uss.onnx --data heldout --prompt box --out perception_box
+uss-sim-diagnose labels --data heldout
 """
 
 from __future__ import annotations
@@ -9,10 +10,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from . import degraded_teacher, perception
+from . import degraded_teacher, labels, perception
 
 # Each adds its subcommand with add_parser(subparsers), whose `run` default takes the parsed arguments.
-DIAGNOSTICS = (degraded_teacher, perception)
+DIAGNOSTICS = (degraded_teacher, perception, labels)
 
 
 def build_parser() -> argparse.ArgumentParser:

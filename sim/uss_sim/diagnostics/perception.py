@@ -29,7 +29,6 @@ The teacher drove these frames, so they are the states a good follower is in; a 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from dataclasses import dataclass, field
@@ -48,6 +47,7 @@ from uss_serve.velocity import VelocityLimits
 from ..agreement import correlation_and_slope
 from ..dataset import load_episode
 from ..geometry import VIEW_NAMES, world_to_robot_xy
+from ..report_files import write_report
 
 NAME = "perception"
 PERSON_TOKEN_COVER = 0.25  # a token is a person's when that person covers at least this share of its patch
@@ -309,7 +309,5 @@ def run(args: argparse.Namespace) -> int:
     text = markdown(report)
     print(text)
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.with_suffix(".md").write_text(text)
-        args.out.with_suffix(".json").write_text(json.dumps(report, indent=1))
+        write_report(args.out, text, report)
     return 0
