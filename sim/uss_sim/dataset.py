@@ -120,11 +120,14 @@ def write_episode(path: str | Path, episode: dict) -> Path:
     return path
 
 
-def load_episode(path: str | Path) -> dict:
-    """Read an episode written by `write_episode` (no pickle: every field is a plain array or string)."""
+def load_episode(path: str | Path, fields: tuple[str, ...] | None = None) -> dict:
+    """Read an episode written by `write_episode` (no pickle: every field is a plain array or string); only
+    `fields` (and its meta) when given, which skips decompressing the frames of a pose-only reader."""
     with np.load(path, allow_pickle=False) as data:
-        out = {k: data[k] for k in data.files}
-    out["prompt_text"] = str(out["prompt_text"])
+        names = data.files if fields is None else [*fields, "meta"]
+        out = {k: data[k] for k in names}
+    if "prompt_text" in out:
+        out["prompt_text"] = str(out["prompt_text"])
     out["meta"] = json.loads(str(out["meta"]))
     if out["meta"].get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{path}: format_version {out['meta'].get('format_version')} is not {FORMAT_VERSION}")

@@ -40,6 +40,7 @@ from ..report_files import write_report
 NAME = "labels"
 NEIGHBOURS = 25  # k of the regression: smooth enough for ~10k frames, local enough for the label's kinks
 HELD_OUT_EVERY = 5  # every fifth episode (by file order) is measured, the others are fit
+POSE_FIELDS = ("robot_pose", "target_pose", "waypoints")  # all the diagnostic reads of an episode
 READINGS = {
     "position now": "position",
     "position and its motion in the frames": "motion_in_frames",
@@ -87,7 +88,7 @@ def measure(data: Path, memory: int) -> dict:
     fit: dict[str, list[np.ndarray]] = {}
     held: dict[str, list[np.ndarray]] = {}
     for i, path in enumerate(files):
-        readings = episode_readings(load_episode(path), memory)
+        readings = episode_readings(load_episode(path, POSE_FIELDS), memory)
         side = held if i % HELD_OUT_EVERY == 0 else fit
         for key, value in readings.items():
             side.setdefault(key, []).append(value)
