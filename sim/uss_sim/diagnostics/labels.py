@@ -35,8 +35,10 @@ import numpy as np
 from ..agreement import correlation_and_slope
 from ..dataset import load_episode
 from ..geometry import world_to_robot_xy
-from ..report_files import write_report
+from .reporting import add_report_parser, measure_and_report
 
+# Its line in uss-sim-diagnose --help.
+SUMMARY = "how much of the teacher's forward speed a perfect reading of the state would explain"
 NAME = "labels"
 NEIGHBOURS = 25  # k of the regression: smooth enough for ~10k frames, local enough for the label's kinks
 HELD_OUT_EVERY = 5  # every fifth episode (by file order) is measured, the others are fit
@@ -125,15 +127,9 @@ def markdown(report: dict) -> str:
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = subparsers.add_parser(
-        NAME,
-        help="how much of the teacher's forward speed a perfect reading of the state would explain",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = add_report_parser(subparsers, NAME, SUMMARY, __doc__)
     p.add_argument("--data", type=Path, required=True, help="a uss-sim-data folder (teacher-driven episodes)")
     p.add_argument("--memory", type=int, default=4, help="frames before the current one (the tiny config's 4)")
-    p.add_argument("--out", type=Path, default=None, help="write OUT.md and OUT.json (default: print only)")
     p.set_defaults(run=run)
     return p
 
@@ -145,13 +141,4 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    try:
-        report = measure(args.data, args.memory)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"uss-sim-diagnose labels: error: {exc}", file=sys.stderr)
-        return 2
-    text = markdown(report)
-    print(text)
-    if args.out is not None:
-        write_report(args.out, text, report)
-    return 0
+    return measure_and_report(NAME, lambda: measure(args.data, args.memory), markdown, args.out)

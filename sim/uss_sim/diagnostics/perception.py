@@ -47,8 +47,10 @@ from uss_serve.velocity import VelocityLimits
 from ..agreement import correlation_and_slope
 from ..dataset import load_episode
 from ..geometry import VIEW_NAMES, world_to_robot_xy
-from ..report_files import write_report
+from .reporting import add_report_parser, measure_and_report
 
+# Its line in uss-sim-diagnose --help.
+SUMMARY = "presence, re-identification and the plan's readings per view on recorded frames, before any closed loop"
 NAME = "perception"
 PERSON_TOKEN_COVER = 0.25  # a token is a person's when that person covers at least this share of its patch
 MIN_PERSON_PIXELS = 20  # people smaller than this in a view (at 128 px) are not counted as in view
@@ -281,17 +283,11 @@ def markdown(report: dict) -> str:
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = subparsers.add_parser(
-        NAME,
-        help="presence, re-identification and the plan's readings per view on recorded frames, before any closed loop",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = add_report_parser(subparsers, NAME, SUMMARY, __doc__)
     p.add_argument("--model", type=Path, required=True, help="the main ONNX file of a uss-export model")
     p.add_argument("--data", type=Path, required=True, help="a uss-sim-data folder (held-out seeds)")
     p.add_argument("--prompt", choices=P.PROMPT_TYPES, default="box", help="prompt type given on the first frame")
     p.add_argument("--every", type=int, default=2, help="measure every N-th frame (all are stepped)")
-    p.add_argument("--out", type=Path, default=None, help="write OUT.md and OUT.json (default: print only)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=run)
     return p
@@ -301,13 +297,7 @@ def run(args: argparse.Namespace) -> int:
     if args.every < 1:
         print(f"uss-sim-diagnose perception: error: --every: expected >= 1, got {args.every}", file=sys.stderr)
         return 2
-    try:
-        report = measure(args.model, args.data, args.prompt, args.every, progress=not args.no_progress)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"uss-sim-diagnose perception: error: {exc}", file=sys.stderr)
-        return 2
-    text = markdown(report)
-    print(text)
-    if args.out is not None:
-        write_report(args.out, text, report)
-    return 0
+    progress = not args.no_progress
+    return measure_and_report(
+        NAME, lambda: measure(args.model, args.data, args.prompt, args.every, progress=progress), markdown, args.out
+    )
