@@ -81,3 +81,6 @@ def test_the_command_writes_its_report_and_refuses_too_few_episodes(tmp_path, ca
     (data / "dt_000004.npz").unlink()
     assert diagnose(["labels", "--data", str(data)]) == 2
     assert "need at least 5" in capsys.readouterr().err
+    write_episode(data / "dt_000004.npz", _episode(np.random.default_rng(2), "range", steps=80))
+    assert diagnose(["labels", "--data", str(data), "--memory", "100"]) == 2  # every episode shorter than that
+    assert "no episode longer than 100 frames" in capsys.readouterr().err

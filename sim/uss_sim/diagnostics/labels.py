@@ -90,10 +90,14 @@ def measure(data: Path, memory: int) -> dict:
     fit: dict[str, list[np.ndarray]] = {}
     held: dict[str, list[np.ndarray]] = {}
     for i, path in enumerate(files):
-        readings = episode_readings(load_episode(path, POSE_FIELDS), memory)
+        episode = load_episode(path, POSE_FIELDS)
+        if len(episode["robot_pose"]) <= memory:
+            continue  # too short to show a motion over the memory
         side = held if i % HELD_OUT_EVERY == 0 else fit
-        for key, value in readings.items():
+        for key, value in episode_readings(episode, memory).items():
             side.setdefault(key, []).append(value)
+    if not fit or not held:
+        raise ValueError(f"{data}: no episode longer than {memory} frames to {'fit' if not fit else 'measure'}")
     fit_y, held_y = np.concatenate(fit["label"])[:, 0], np.concatenate(held["label"])[:, 0]
     rows = {}
     for name, key in READINGS.items():
