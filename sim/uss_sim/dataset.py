@@ -125,6 +125,9 @@ def load_episode(path: str | Path, fields: tuple[str, ...] | None = None) -> dic
     `fields` (and its meta) when given, which skips decompressing the frames of a pose-only reader."""
     with np.load(path, allow_pickle=False) as data:
         names = data.files if fields is None else [*fields, "meta"]
+        missing = sorted(set(names) - set(data.files))
+        if missing:
+            raise ValueError(f"{path}: no field {', '.join(missing)} (an episode of uss-sim-data has them)")
         out = {k: data[k] for k in names}
     if "prompt_text" in out:
         out["prompt_text"] = str(out["prompt_text"])

@@ -84,3 +84,8 @@ def test_the_command_writes_its_report_and_refuses_too_few_episodes(tmp_path, ca
     write_episode(data / "dt_000004.npz", _episode(np.random.default_rng(2), "range", steps=80))
     assert diagnose(["labels", "--data", str(data), "--memory", "100"]) == 2  # every episode shorter than that
     assert "no episode longer than 100 frames" in capsys.readouterr().err
+    episode = _episode(np.random.default_rng(3), "range")
+    del episode["target_pose"]
+    write_episode(data / "dt_000000.npz", episode)
+    assert diagnose(["labels", "--data", str(data)]) == 2
+    assert "no field target_pose" in capsys.readouterr().err
