@@ -6,7 +6,6 @@ Episode i of a run with seed S is episode seed S + i of the split, so a run is d
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -15,7 +14,7 @@ from tqdm import tqdm
 from .agreement import CommandAgreement
 from .metrics import EpisodeResult, SplitMetrics, aggregate
 from .policies import Policy
-from .report_files import report_paths
+from .report_files import write_report
 from .sim_robot import SimRobot
 from .video import VideoRecorder
 
@@ -111,9 +110,6 @@ class EvalReport:
 
     def write(self, path: str | Path) -> tuple[Path, Path]:
         """Write NAME.md (the table) and NAME.json (the same numbers, machine-readable)."""
-        md, js = report_paths(path)
-        md.parent.mkdir(parents=True, exist_ok=True)
-        md.write_text(self.table())
         report = {
             "policy": self.policy,
             "split": self.split,
@@ -124,5 +120,4 @@ class EvalReport:
         }
         if self.agreement is not None and self.agreement.steps:
             report["teacher_agreement"] = self.agreement.summary()
-        js.write_text(json.dumps(report, indent=1))
-        return md, js
+        return write_report(path, self.table(), report)

@@ -69,9 +69,11 @@ def robot_to_world(pose: np.ndarray) -> np.ndarray:
 
 
 def world_to_robot_xy(pose: np.ndarray, points_xy: np.ndarray) -> np.ndarray:
-    """World (x, y) points [n, 2] into the robot frame of `pose` (x, y, yaw)."""
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    d = np.asarray(points_xy, dtype=np.float64) - pose[:2]
+    """World (x, y) points [n, 2] into the robot frame of `pose` (x, y, yaw); or, with poses [n, 3], each point
+    [n, 2] into the frame of its own pose."""
+    pose = np.asarray(pose, dtype=np.float64)
+    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
+    d = np.asarray(points_xy, dtype=np.float64) - pose[..., :2]
     return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
 
 

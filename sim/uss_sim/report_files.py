@@ -16,9 +16,10 @@ def report_paths(name: str | Path) -> tuple[Path, Path]:
     return path.with_name(path.name + ".md"), path.with_name(path.name + ".json")
 
 
-def write_report(name: str | Path, text: str, report: dict) -> None:
-    """NAME.md holding `text` and NAME.json holding `report`, their folder made if need be."""
+def write_report(name: str | Path, text: str, report: dict | list) -> tuple[Path, Path]:
+    """NAME.md holding `text` and NAME.json holding `report`, their folder made if need be; returns the two."""
     md, js = report_paths(name)
     md.parent.mkdir(parents=True, exist_ok=True)
     md.write_text(text)
     js.write_text(json.dumps(report, indent=1))
+    return md, js

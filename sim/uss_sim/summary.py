@@ -20,7 +20,7 @@ from pathlib import Path
 
 from .episodes import SPLITS
 from .metrics import EpisodeResult, SplitMetrics, aggregate
-from .report_files import report_paths
+from .report_files import write_report
 
 
 @dataclass(frozen=True)
@@ -178,9 +178,6 @@ def main(argv: list[str] | None = None) -> int:
     text = table(cells)
     print(text, end="")
     if args.out:
-        md, js = report_paths(args.out)
-        md.parent.mkdir(parents=True, exist_ok=True)
-        md.write_text(text)
         rows = [
             {
                 "label": c.label,
@@ -197,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
             }
             for c in cells
         ]
-        js.write_text(json.dumps(rows, indent=1))
+        write_report(args.out, text, rows)
     return 0
 
 

@@ -54,20 +54,20 @@ READINGS = {
 def episode_readings(ep: dict, memory: int) -> dict[str, np.ndarray]:
     """Per frame t >= memory (>= 1) of one episode: each reading's features [n, d] and the label [n, 1] (metres)."""
     robot, target = ep["robot_pose"].astype(np.float64), ep["target_pose"][:, :2].astype(np.float64)
-    dt = float(ep["meta"]["control_dt_s"])
-    rows: dict[str, list[np.ndarray]] = {key: [] for key in (*READINGS.values(), "label")}
-    span = memory * dt  # seconds over which the motions are taken
-    for t in range(memory, len(robot)):
-        now, then = world_to_robot_xy(robot[t], target[t]), t - memory
-        in_frames = (now - world_to_robot_xy(robot[then], target[then])) / span
-        over_ground = (now - world_to_robot_xy(robot[t], target[then])) / span
-        ego = -world_to_robot_xy(robot[t], robot[then, :2]) / span  # where the robot was, seen from now
-        rows["position"].append(now)
-        rows["motion_in_frames"].append(np.concatenate([now, in_frames]))
-        rows["motion_over_ground"].append(np.concatenate([now, over_ground]))
-        rows["position_ego"].append(np.concatenate([now, ego]))
-        rows["label"].append(np.array([ep["waypoints"][t, 0, 0]]))
-    return {key: np.array(value).reshape(len(value), -1) for key, value in rows.items()}
+    span = memory * float(ep["meta"]["control_dt_s"])  # seconds over which the motions are taken
+    now = np.arange(memory, len(robot))
+    then = now - memory
+    position = world_to_robot_xy(robot[now], target[now])
+    in_frames = (position - world_to_robot_xy(robot[then], target[then])) / span
+    over_ground = (position - world_to_robot_xy(robot[now], target[then])) / span
+    ego = -world_to_robot_xy(robot[now], robot[then, :2]) / span  # where the robot was, seen from now
+    return {
+        "position": position,
+        "motion_in_frames": np.concatenate([position, in_frames], -1),
+        "motion_over_ground": np.concatenate([position, over_ground], -1),
+        "position_ego": np.concatenate([position, ego], -1),
+        "label": ep["waypoints"][now, 0, :1].astype(np.float64),
+    }
 
 
 def knn_predict(fit_x: np.ndarray, fit_y: np.ndarray, query: np.ndarray, k: int = NEIGHBOURS) -> np.ndarray:
